@@ -1,0 +1,32 @@
+"""r3jax: Reward-weighted Regression with sample Reuse (R^3) in JAX.
+
+Hachiya, Peters and Sugiyama, "Efficient Sample Reuse in EM-based Policy
+Search", ECML PKDD 2009. The public API:
+
+* estimators (Secs. 2-3): :func:`aiw_fit` (Eq. (7)), :func:`stratified_folds`
+  and :func:`iwcv_scores` (Sec. 3.2), :func:`expected_return` (Monte Carlo J
+  under common random numbers), :class:`GaussianPolicy` (Eq. (4));
+* tasks: :class:`Plate` (Sec. 3.3) and ``Wam`` (Sec. 4, in ``r3jax.tasks``);
+* the learning loop: :class:`R3Config`, :func:`hyperparams`, :func:`make_r3`
+  and :func:`make_train`.
+"""
+
+from r3jax.core.aiw import aiw_fit
+from r3jax.core.iwcv import iwcv_scores, stratified_folds
+from r3jax.core.policy import GaussianPolicy
+from r3jax.learn.r3 import R3Config, hyperparams, make_r3, make_train
+from r3jax.learn.rollout import expected_return
+from r3jax.tasks.plate import Plate
+
+__all__ = [
+    "aiw_fit",
+    "stratified_folds",
+    "iwcv_scores",
+    "expected_return",
+    "GaussianPolicy",
+    "Plate",
+    "R3Config",
+    "hyperparams",
+    "make_r3",
+    "make_train",
+]

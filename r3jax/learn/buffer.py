@@ -1,0 +1,52 @@
+"""The fixed-capacity sample-reuse buffer ``D^{1:L}`` (Sec. 2.5).
+
+R^3 keeps every episode it has collected. A jitted loop needs static shapes, so
+the buffer is allocated once for all ``C = L_max * M`` episodes of a run and a
+boolean ``mask`` switches on the slots filled so far. Episodes are stored as
+their sufficient statistics (:mod:`r3jax.core.stats`), which is all the
+regression, the importance weights and IWCV ever read.
+
+Every leaf has the episode axis first: ``[C, ...]``; per-subsystem leaves then
+carry the subsystem axis ``A`` second.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from r3jax.core.stats import EpisodeStats
+
+
+class Buffer(NamedTuple):
+    stats: EpisodeStats  # gram [C, A, b, b], cross [C, A, b], sq/steps [C, A]
+    returns: jax.Array  # [C, A] untransformed returns R(d)
+    em_weights: jax.Array  # [C, A] transformed returns R'(d) of Eq. (9)
+    log_p_behaviour: jax.Array  # [C, A] log P(d; theta_l) of the generating policy
+    dataset_id: jax.Array  # [C] int: the iteration l that collected the episode
+    mask: jax.Array  # [C] bool: slot holds an episode
+
+
+def empty_buffer(
+    capacity: int, num_subsystems: int, num_features: int, dtype
+) -> Buffer:
+    """An all-masked buffer of ``capacity`` slots."""
+    c, a, b = capacity, num_subsystems, num_features
+    zeros = lambda *shape: jnp.zeros(shape, dtype)  # noqa: E731
+    return Buffer(
+        stats=EpisodeStats(zeros(c, a, b, b), zeros(c, a, b), zeros(c, a), zeros(c, a)),
+        returns=zeros(c, a),
+        em_weights=zeros(c, a),
+        log_p_behaviour=zeros(c, a),
+        dataset_id=jnp.zeros(c, jnp.int32),
+        mask=jnp.zeros(c, bool),
+    )
+
+
+def append(buffer: Buffer, batch: Buffer, start: jax.Array) -> Buffer:
+    """Write ``batch`` (a :class:`Buffer` of ``M`` episodes) at slot ``start``."""
+    return jax.tree.map(
+        lambda whole, part: jax.lax.dynamic_update_slice_in_dim(whole, part, start, 0),
+        buffer,
+        batch,
+    )

@@ -1,0 +1,127 @@
+"""Episodes of a task under a linear Gaussian policy, as ``lax.scan`` programs.
+
+An episode starts from ``s_1 ~ P_1`` and takes ``N`` actions
+``a_n = k^T phi(s_n) + sigma * eps_n``. The standard normal ``eps: [N, A]`` is
+drawn from the episode's key independently of the policy, so two policies
+rolled out with the same key see the same initial state and the same noise:
+common random numbers, which is what makes the Monte Carlo comparison of
+candidate policies in :func:`expected_return` sharp.
+"""
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from r3jax.core.policy import GaussianPolicy, sample_action
+from r3jax.tasks.base import Task
+
+Features = Callable[[jax.Array], jax.Array]
+
+
+class Episodes(NamedTuple):
+    """Recorded episodes; a leading batch axis ``[M, ...]`` when collected."""
+
+    obs: jax.Array  # [N, A, d] states s_n at which the actions were taken
+    actions: jax.Array  # [N, A] actions as drawn (before the task clips them)
+    rewards: jax.Array  # [N, A] rewards r_n = R(s_n, a_n, s_{n+1})
+
+
+def _start(key, task, params, num_steps, dtype):
+    key_reset, key_noise = jax.random.split(key)
+    noise = jax.random.normal(key_noise, (num_steps, task.num_subsystems), dtype)
+    return task.reset(key_reset, params), noise
+
+
+def _act(task, params, policy, features, state, eps):
+    action = sample_action(policy, features(state.obs), eps)
+    return action, task.step(state, action, params)
+
+
+def rollout(
+    key: jax.Array,
+    task: Task,
+    params: Any,
+    policy: GaussianPolicy,
+    features: Features,
+    num_steps: int,
+) -> Episodes:
+    """One recorded episode of ``num_steps`` steps: leaves ``[N, A, ...]``."""
+    state, noise = _start(key, task, params, num_steps, policy.sigma.dtype)
+
+    def step(state, eps):
+        action, next_state = _act(task, params, policy, features, state, eps)
+        return next_state, (state.obs, action, next_state.reward)
+
+    _, (obs, actions, rewards) = jax.lax.scan(step, state, noise)
+    return Episodes(obs, actions, rewards)
+
+
+def collect(
+    key: jax.Array,
+    task: Task,
+    params: Any,
+    policy: GaussianPolicy,
+    features: Features,
+    num_episodes: int,
+    num_steps: int,
+) -> Episodes:
+    """``M`` independent recorded episodes: leaves ``[M, N, A, ...]``."""
+    keys = jax.random.split(key, num_episodes)
+    return jax.vmap(rollout, (0, None, None, None, None, None))(
+        keys, task, params, policy, features, num_steps
+    )
+
+
+def discounted_return(
+    key: jax.Array,
+    task: Task,
+    params: Any,
+    policy: GaussianPolicy,
+    features: Features,
+    num_steps: int,
+    gamma: float | jax.Array,
+) -> jax.Array:
+    """``R(d)`` of one episode, accumulated on the fly (nothing recorded): ``[A]``."""
+    state, noise = _start(key, task, params, num_steps, policy.sigma.dtype)
+    zero = jnp.zeros(task.num_subsystems, noise.dtype)
+
+    def step(carry, eps):
+        state, total, discount = carry
+        _, next_state = _act(task, params, policy, features, state, eps)
+        return (
+            next_state,
+            total + discount * next_state.reward,
+            discount * gamma,
+        ), None
+
+    (_, total, _), _ = jax.lax.scan(
+        step, (state, zero, jnp.ones((), noise.dtype)), noise
+    )
+    return total
+
+
+def expected_return(
+    key: jax.Array,
+    task: Task,
+    params: Any,
+    policy: GaussianPolicy,
+    features: Features,
+    num_episodes: int,
+    num_steps: int,
+    gamma: float | jax.Array,
+) -> jax.Array:
+    """Monte Carlo estimate of ``J(theta)`` per subsystem: ``[A]``.
+
+    ``J(theta) ~= (1 / E) sum_e R(d_e)`` over ``E = num_episodes`` episodes. Call
+    it with the *same* ``key`` for every ``theta`` you compare: each episode
+    then starts from the same state with the same noise (common random
+    numbers), so differences between candidates are not drowned in sampling
+    noise.
+    """
+    keys = jax.random.split(key, num_episodes)
+    returns = jax.vmap(discounted_return, (0, None, None, None, None, None, None))(
+        keys, task, params, policy, features, num_steps, gamma
+    )
+    return jnp.mean(returns, axis=0)

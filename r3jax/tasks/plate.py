@@ -1,0 +1,83 @@
+"""The one-dimensional ball-on-plate task of Sec. 3.3.
+
+The ball's distance ``x`` [m] from the plate's centre and its velocity ``xdot``
+[m/s] follow, with the plate angle ``a`` [rad] set within one step,
+
+    xdot_{t+1} = xdot_t + dt * (-(f / m) * xdot_t - g * sin(a_t)),
+    x_{t+1}    = x_t + xdot_{t+1} * dt,
+
+with f = 0.5, m = 3 kg, g = 9.8 m/s^2 and dt = 0.05 s. The reward is
+
+    R(s, a, s') = -s'^T diag(1, 0.5) s' - 0.1 a^2,
+
+maximal (zero) when the ball rests at the centre. The plate angle lies in
+(-pi/4, pi/4): the sampled Gaussian action is clipped before it is applied,
+and the reward charges the angle actually applied (DESIGN-NOTES item 6); the
+policy's likelihood still uses the action as drawn.
+
+The paper does not state the initial-state distribution P_1. We draw
+``x ~ U[-0.5, 0.5]`` m with the ball at rest (``xdot = 0``); both ranges are
+parameters (``init_low``, ``init_high``) and are exposed in the YAML configs.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class PlateParams(NamedTuple):
+    """Physical constants and P_1 of the plate task (all traced numbers)."""
+
+    friction: float | jax.Array = 0.5  # f
+    mass: float | jax.Array = 3.0  # m [kg]
+    gravity: float | jax.Array = 9.8  # [m/s^2]
+    dt: float | jax.Array = 0.05  # [s]
+    action_limit: float | jax.Array = jnp.pi / 4  # |a| < pi/4 [rad]
+    state_cost: tuple | jax.Array = (1.0, 0.5)  # diagonal of the reward's Q
+    action_cost: float | jax.Array = 0.1
+    init_low: tuple | jax.Array = (-0.5, 0.0)  # P_1: lower corner of (x, xdot)
+    init_high: tuple | jax.Array = (0.5, 0.0)  # P_1: upper corner of (x, xdot)
+
+
+class PlateState(NamedTuple):
+    obs: jax.Array  # [1, 2]: (x, xdot) of the single subsystem
+    reward: jax.Array  # [1]: reward of the transition into this state
+
+
+class Plate:
+    """Ball on a plate whose angle is the action (``A = 1``, ``d = 2``)."""
+
+    num_subsystems = 1
+    obs_dim = 2
+
+    def __hash__(self):
+        return hash(type(self))
+
+    def __eq__(self, other):
+        return type(self) is type(other)
+
+    def __repr__(self):
+        return "Plate()"
+
+    def default_params(self) -> PlateParams:
+        return jax.tree.map(jnp.asarray, PlateParams())
+
+    def reset(self, key: jax.Array, params: PlateParams) -> PlateState:
+        low = jnp.asarray(params.init_low)
+        high = jnp.asarray(params.init_high)
+        s = jax.random.uniform(key, (2,), dtype=low.dtype, minval=low, maxval=high)
+        return PlateState(obs=s[None, :], reward=jnp.zeros((1,), s.dtype))
+
+    def step(
+        self, state: PlateState, action: jax.Array, params: PlateParams
+    ) -> PlateState:
+        x, xdot = state.obs[0, 0], state.obs[0, 1]
+        angle = jnp.clip(action[0], -params.action_limit, params.action_limit)
+        drag = -(params.friction / params.mass) * xdot
+        xdot_next = xdot + params.dt * (drag - params.gravity * jnp.sin(angle))
+        x_next = x + xdot_next * params.dt
+        s_next = jnp.stack([x_next, xdot_next])
+        q = jnp.asarray(params.state_cost, s_next.dtype)
+        reward = -jnp.sum(q * s_next**2) - params.action_cost * angle**2
+        return PlateState(obs=s_next[None, :], reward=reward[None])

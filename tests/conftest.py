@@ -1,0 +1,29 @@
+"""Shared fixtures. Compiled functions are shared across tests by module scope."""
+
+import jax
+import numpy as np
+import pytest
+
+
+@pytest.fixture
+def x64():
+    """Run the test body with ``jax_enable_x64`` on (float64 everywhere)."""
+    with jax.enable_x64(True):
+        yield
+
+
+def random_problem(seed, num_episodes=10, num_steps=6, num_features=2, spread=1.0):
+    """A random regression problem in float64 NumPy: returns a dict of arrays."""
+    rng = np.random.default_rng(seed)
+    phi = rng.normal(size=(num_episodes, num_steps, num_features))
+    k_true = rng.normal(size=num_features)
+    actions = phi @ k_true + 0.3 * rng.normal(size=(num_episodes, num_steps))
+    returns_eval = -rng.uniform(0.5, 2.0, size=num_episodes)
+    return dict(
+        phi=phi,
+        actions=actions,
+        returns_fit=-1.0 / (1e-5 + returns_eval),
+        returns_eval=returns_eval,
+        log_w=spread * rng.normal(size=num_episodes),
+        log_p_behaviour=rng.normal(size=num_episodes) - 5.0,
+    )

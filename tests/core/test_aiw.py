@@ -1,0 +1,111 @@
+"""aiw_fit (Eq. (7)) against the float64 NumPy transcription, and its invariants."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from r3jax.core.aiw import aiw_fit, effective_sample_size
+from tests import reference
+from tests.conftest import random_problem
+
+
+@pytest.mark.parametrize("nu", [0.0, 0.3, 0.7, 1.0])
+@pytest.mark.parametrize("masked", [False, True])
+def test_matches_reference(x64, nu, masked):
+    p = random_problem(seed=int(10 * nu) + masked)
+    mask = np.arange(10) % 3 != 0 if masked else None
+    k, sigma = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu, mask)
+    k_ref, sigma_ref = reference.aiw_fit(
+        p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu, mask
+    )
+    np.testing.assert_allclose(k, k_ref, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(sigma, sigma_ref, rtol=1e-6)
+
+
+def test_float32_is_close_to_reference():
+    p = random_problem(seed=7)
+    k, sigma = aiw_fit(
+        *(jnp.asarray(p[n], jnp.float32) for n in ("phi", "actions", "returns_fit")),
+        jnp.asarray(p["log_w"], jnp.float32),
+        0.5,
+    )
+    assert k.dtype == jnp.float32
+    k_ref, sigma_ref = reference.aiw_fit(
+        p["phi"], p["actions"], p["returns_fit"], p["log_w"], 0.5
+    )
+    np.testing.assert_allclose(k, k_ref, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(sigma, sigma_ref, rtol=1e-4)
+
+
+def test_nu_zero_is_niw_and_nu_one_is_iw(x64):
+    p = random_problem(seed=3, spread=2.0)
+    zeros = np.zeros(10)
+    niw = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], 0.0)
+    unweighted = aiw_fit(p["phi"], p["actions"], p["returns_fit"], zeros, 0.3)
+    np.testing.assert_allclose(niw[0], unweighted[0], rtol=1e-12)
+    # IW: R' w folded into the EM weights, with no further importance weight.
+    iw = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], 1.0)
+    folded = p["returns_fit"] * np.exp(p["log_w"])
+    iw_folded = aiw_fit(p["phi"], p["actions"], folded, zeros, 0.0)
+    np.testing.assert_allclose(iw[0], iw_folded[0], rtol=1e-10)
+    np.testing.assert_allclose(iw[1], iw_folded[1], rtol=1e-10)
+
+
+def test_common_scale_of_weights_changes_nothing(x64):
+    p = random_problem(seed=4)
+    base = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], 0.6)
+    shifted = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"] + 700.0, 0.6)
+    scaled = aiw_fit(p["phi"], p["actions"], 1e-30 * p["returns_fit"], p["log_w"], 0.6)
+    for other in (shifted, scaled):
+        np.testing.assert_allclose(base[0], other[0], rtol=1e-10)
+        np.testing.assert_allclose(base[1], other[1], rtol=1e-10)
+
+
+def test_huge_log_weights_stay_finite():
+    # exp(800) overflows float32 and float64 alike; log space must not care.
+    p = random_problem(seed=5, spread=800.0)
+    k, sigma = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], 1.0)
+    assert np.all(np.isfinite(k)) and np.isfinite(sigma)
+
+
+def test_degenerate_inputs_never_give_nan():
+    p = random_problem(seed=6)
+    nothing = np.zeros(10, bool)
+    k, sigma = aiw_fit(
+        p["phi"], p["actions"], p["returns_fit"], p["log_w"], 0.5, nothing
+    )
+    np.testing.assert_array_equal(k, 0.0)
+    assert sigma == pytest.approx(1e-3)
+    # Zero features: a singular Gram matrix.
+    k, sigma = aiw_fit(0 * p["phi"], p["actions"], p["returns_fit"], p["log_w"], 0.5)
+    assert np.all(np.isfinite(k)) and np.isfinite(sigma)
+    # Zero EM weights everywhere, and negative ones (treated as zero).
+    k, sigma = aiw_fit(p["phi"], p["actions"], 0 * p["returns_fit"], p["log_w"], 0.5)
+    assert np.all(np.isfinite(k)) and np.isfinite(sigma)
+    k, sigma = aiw_fit(p["phi"], p["actions"], -p["returns_fit"], p["log_w"], 0.5)
+    assert np.all(np.isfinite(k)) and np.isfinite(sigma)
+    # Noise-free actions: sigma collapses to its floor.
+    exact = p["phi"] @ np.array([0.3, -0.2])
+    _, sigma = aiw_fit(p["phi"], exact, p["returns_fit"], p["log_w"], 0.5, None, 0.05)
+    assert sigma == pytest.approx(0.05)
+
+
+def test_vmap_over_nu_grid_matches_single_fits(x64):
+    p = random_problem(seed=8)
+    grid = jnp.linspace(0.0, 1.0, 5)
+    ks, sigmas = jax.vmap(aiw_fit, (None, None, None, None, 0))(
+        p["phi"], p["actions"], p["returns_fit"], p["log_w"], grid
+    )
+    for i, nu in enumerate(grid):
+        k, sigma = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu)
+        np.testing.assert_allclose(ks[i], k, rtol=1e-12)
+        np.testing.assert_allclose(sigmas[i], sigma, rtol=1e-12)
+
+
+def test_effective_sample_size():
+    assert effective_sample_size(jnp.zeros(8)) == pytest.approx(8.0)
+    assert effective_sample_size(jnp.array([0.0, -1e4, -1e4])) == pytest.approx(1.0)
+    mask = jnp.array([True, True, False])
+    assert effective_sample_size(jnp.zeros(3), mask) == pytest.approx(2.0)
+    assert effective_sample_size(jnp.zeros(3), jnp.zeros(3, bool)) == 0.0

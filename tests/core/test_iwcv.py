@@ -1,0 +1,151 @@
+"""iwcv_scores and stratified_folds against the NumPy transcription of Sec. 3.2."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from r3jax.core.iwcv import iwcv_scores, stratified_folds
+from r3jax.core.stats import episode_stats, trajectory_log_likelihood
+from tests import reference
+from tests.conftest import random_problem
+
+GRID = np.linspace(0.0, 1.0, 6)
+
+
+def _folds(num_episodes, num_folds, seed=0):
+    return stratified_folds(
+        jax.random.key(seed), jnp.arange(num_episodes) // 5, num_folds
+    )
+
+
+@pytest.mark.parametrize("normalizer", ["stable", "ordinary", "pooled"])
+@pytest.mark.parametrize("masked", [False, True])
+def test_matches_reference(x64, normalizer, masked):
+    p = random_problem(seed=11 + masked, num_episodes=15)
+    folds = np.asarray(_folds(15, 5))
+    mask = np.arange(15) < 10 if masked else None
+    args = (
+        p["phi"],
+        p["actions"],
+        p["returns_fit"],
+        p["returns_eval"],
+        p["log_p_behaviour"],
+        p["log_w"],
+        folds,
+        GRID,
+    )
+    scores = iwcv_scores(*args, 5, normalizer, mask)
+    expected = reference.iwcv_scores(*args, 5, normalizer, mask)
+    assert scores.shape == (len(GRID),)
+    np.testing.assert_allclose(scores, expected, rtol=1e-8)
+
+
+def test_stable_with_one_validation_episode_per_fold_is_flat(x64):
+    # M = K = 5 and a single dataset: each fold validates one episode, and the
+    # self-normalised score is that episode's own return for every nu.
+    p = random_problem(seed=12, num_episodes=5)
+    folds = _folds(5, 5)
+    args = (p["phi"], p["actions"], p["returns_fit"], p["returns_eval"])
+    rest = (p["log_p_behaviour"], p["log_w"], folds, GRID, 5)
+    stable = iwcv_scores(*args, *rest, "stable")
+    np.testing.assert_allclose(stable, np.mean(p["returns_eval"]), rtol=1e-12)
+    ordinary = iwcv_scores(*args, *rest, "ordinary")
+    assert np.ptp(ordinary) > 1e-3
+
+
+def test_float32_agrees_with_float64():
+    p = random_problem(seed=13, num_episodes=10)
+    folds = _folds(10, 5)
+    cast = {name: jnp.asarray(v, jnp.float32) for name, v in p.items()}
+    scores = iwcv_scores(
+        cast["phi"],
+        cast["actions"],
+        cast["returns_fit"],
+        cast["returns_eval"],
+        cast["log_p_behaviour"],
+        cast["log_w"],
+        folds,
+        GRID,
+        5,
+        "pooled",
+    )
+    assert scores.dtype == jnp.float32
+    expected = reference.iwcv_scores(
+        p["phi"],
+        p["actions"],
+        p["returns_fit"],
+        p["returns_eval"],
+        p["log_p_behaviour"],
+        p["log_w"],
+        np.asarray(folds),
+        GRID,
+        5,
+        "pooled",
+    )
+    np.testing.assert_allclose(scores, expected, rtol=1e-3)
+
+
+def test_on_policy_weights_are_one(x64):
+    p = random_problem(seed=14)
+    stats = episode_stats(jnp.asarray(p["phi"]), jnp.asarray(p["actions"]))
+    k, sigma = jnp.array([0.2, -0.1]), jnp.asarray(0.4)
+    log_p = trajectory_log_likelihood(stats, k, sigma)
+    log_w = trajectory_log_likelihood(stats, k, sigma) - log_p
+    np.testing.assert_array_equal(log_w, 0.0)
+    expected = [
+        reference.log_p_trajectory(p["phi"][e], p["actions"][e], k, 0.4)
+        for e in range(10)
+    ]
+    np.testing.assert_allclose(log_p, expected, rtol=1e-10)
+
+
+def test_folds_are_stratified():
+    dataset_ids = jnp.repeat(jnp.arange(4), 10)  # L = 4 datasets of M = 10
+    for seed in range(3):
+        folds = np.asarray(stratified_folds(jax.random.key(seed), dataset_ids, 5))
+        for dataset in range(4):
+            counts = np.bincount(folds[np.asarray(dataset_ids) == dataset], minlength=5)
+            np.testing.assert_array_equal(counts, 2)
+    a = stratified_folds(jax.random.key(0), dataset_ids, 5)
+    b = stratified_folds(jax.random.key(1), dataset_ids, 5)
+    assert not np.array_equal(a, b), "folds must depend on the key"
+    # Jittable, with the same result.
+    jitted = jax.jit(stratified_folds, static_argnums=2)(
+        jax.random.key(0), dataset_ids, 5
+    )
+    np.testing.assert_array_equal(jitted, a)
+
+
+def test_folds_reject_bad_layouts():
+    with pytest.raises(ValueError, match="not divisible"):
+        stratified_folds(jax.random.key(0), jnp.zeros(7, int), 5)
+    with pytest.raises(ValueError, match="K >= 2"):
+        stratified_folds(jax.random.key(0), jnp.zeros(6, int), 1)
+
+
+def test_iwcv_rejects_unknown_normalizer():
+    p = random_problem(seed=15)
+    with pytest.raises(ValueError, match="normalizer"):
+        iwcv_scores(
+            p["phi"],
+            p["actions"],
+            p["returns_fit"],
+            p["returns_eval"],
+            p["log_p_behaviour"],
+            p["log_w"],
+            _folds(10, 5),
+            GRID,
+            5,
+            "bogus",
+        )
+
+
+def test_select_nu_breaks_rounding_ties_toward_small_nu():
+    from r3jax.core.iwcv import select_nu
+
+    grid = jnp.linspace(0.0, 1.0, 5)
+    flat = jnp.array([-0.0882179, -0.08821791, -0.0882179, -0.08821789, -0.0882179])
+    assert float(select_nu(flat, grid)) == 0.0
+    peaked = jnp.array([-3.0, -2.0, -1.0, -2.0, -3.0])
+    assert float(select_nu(peaked, grid)) == 0.5

@@ -1,0 +1,140 @@
+"""The learning loop: determinism, jit/vmap equivalences, and that R^3 learns."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from r3jax.core.returns import discounted_returns
+from r3jax.learn.r3 import R3Config, hyperparams, make_r3
+from r3jax.learn.rollout import collect, discounted_return
+from r3jax.tasks.plate import Plate
+
+SMALL = R3Config(
+    task=Plate(),
+    iterations=3,
+    episodes=5,
+    steps=6,
+    eval_episodes=8,
+    normalizer="pooled",
+)
+R3_SMALL = make_r3(SMALL)
+HP = hyperparams(SMALL.task, select_nu=True)
+
+
+@pytest.fixture(scope="module")
+def train_jit():
+    return jax.jit(R3_SMALL.train)
+
+
+@pytest.fixture(scope="module")
+def train_trials():
+    return jax.jit(jax.vmap(R3_SMALL.train, (0, None)))
+
+
+def test_shapes_and_finiteness(train_jit):
+    state, metrics = train_jit(jax.random.key(0), HP)
+    assert metrics.expected_return.shape == (3, 1)
+    assert metrics.iwcv.shape == (3, 1, 11)
+    assert metrics.k.shape == (3, 1, 2) and metrics.sigma.shape == (3, 1)
+    for leaf in jax.tree.leaves(metrics):
+        assert np.all(np.isfinite(leaf))
+    assert int(state.buffer.mask.sum()) == 15
+    np.testing.assert_array_equal(state.buffer.dataset_id, np.repeat(np.arange(3), 5))
+    assert np.all(np.isin(np.asarray(metrics.nu), HP.nu_grid))
+
+
+def test_same_key_same_result(train_jit):
+    a = train_jit(jax.random.key(3), HP)[1]
+    b = train_jit(jax.random.key(3), HP)[1]
+    c = train_jit(jax.random.key(4), HP)[1]
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.expected_return, c.expected_return)
+
+
+def test_jit_matches_no_jit(train_jit):
+    key = jax.random.key(1)
+    with jax.disable_jit():
+        eager = R3_SMALL.train(key, HP)[1]
+    jitted = train_jit(key, HP)[1]
+    for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
+        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-5)
+
+
+def test_vmap_over_trials_matches_python_loop(train_jit, train_trials):
+    keys = jax.random.split(jax.random.key(2), 3)
+    batched = train_trials(keys, HP)[1]
+    for i in range(3):
+        single = train_jit(keys[i], HP)[1]
+        for x, y in zip(jax.tree.leaves(batched), jax.tree.leaves(single), strict=True):
+            np.testing.assert_allclose(x[i], y, rtol=1e-5, atol=1e-6)
+
+
+def test_chunked_run_equals_whole_run(train_jit):
+    key = jax.random.key(5)
+    run = jax.jit(R3_SMALL.run, static_argnums=2)
+    state = R3_SMALL.init(key, HP)
+    state, first = run(state, HP, 1)
+    _, rest = run(state, HP, 2)
+    whole = train_jit(key, HP)[1]
+    chunks = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), first, rest)
+    for x, y in zip(jax.tree.leaves(chunks), jax.tree.leaves(whole), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+
+
+def test_fixed_nu_scenarios_report_their_nu(train_jit):
+    metrics = train_jit(jax.random.key(0), hyperparams(SMALL.task, nu=0.4))[1]
+    np.testing.assert_allclose(metrics.nu, 0.4)
+
+
+def test_first_iteration_is_common_to_all_scenarios(train_jit):
+    # Common random numbers: same initial policy, states and noise.
+    key = jax.random.key(6)
+    niw = train_jit(key, hyperparams(SMALL.task, nu=0.0))[1]
+    iw = train_jit(key, hyperparams(SMALL.task, nu=1.0))[1]
+    np.testing.assert_array_equal(niw.k[0], iw.k[0])
+    np.testing.assert_array_equal(niw.expected_return[0], iw.expected_return[0])
+    np.testing.assert_array_equal(niw.sample_return[0], iw.sample_return[0])
+
+
+def test_accumulated_return_equals_recorded_return():
+    task, params = Plate(), Plate().default_params()
+    state = R3_SMALL.init(jax.random.key(0), HP)
+    key = jax.random.key(9)
+    recorded = collect(key, task, params, state.policy, SMALL.features, 1, 6)
+    expected = discounted_returns(recorded.rewards, 0.95)[0]
+    accumulated = discounted_return(
+        jax.random.split(key, 1)[0], task, params, state.policy, SMALL.features, 6, 0.95
+    )
+    np.testing.assert_allclose(accumulated, expected, rtol=1e-6)
+
+
+def test_config_rejects_bad_layouts():
+    with pytest.raises(ValueError, match="not divisible"):
+        R3Config(task=Plate(), episodes=6, folds=5)
+    with pytest.raises(ValueError, match="iterations"):
+        R3Config(task=Plate(), iterations=0)
+    with pytest.raises(ValueError, match="normalizer"):
+        R3Config(task=Plate(), normalizer="median")
+
+
+def test_r3_learns_on_the_plate():
+    """Ten R^3 iterations must gain clearly over the initial policy.
+
+    Measured in this test's setting (seed 42, 8 trials): the mean J rises from
+    -1.44 to -1.20, a gain of 0.24 with a standard error of 0.08, and 7 of 8
+    trials gain. An estimator that ignored the reward weighting would leave
+    the gain near zero.
+    """
+    config = R3Config(
+        task=Plate(), iterations=10, episodes=5, eval_episodes=100, normalizer="pooled"
+    )
+    train = jax.jit(jax.vmap(make_r3(config).train, (0, None)))
+    keys = jax.random.split(jax.random.key(42), 8)
+    returns = np.asarray(
+        train(keys, hyperparams(config.task, select_nu=True))[1].expected_return[..., 0]
+    )  # [T, L]
+    gain = returns[:, -3:].mean(axis=1) - returns[:, 0]
+    assert gain.mean() > 0.1, f"mean gain {gain.mean():.3f}"
+    assert (gain > 0).mean() >= 0.75

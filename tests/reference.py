@@ -1,0 +1,101 @@
+"""Plain float64 NumPy transcriptions of the paper's formulas, for the tests.
+
+Per-step Python loops and nothing clever: these are meant to be read against
+Eqs. (4), (7) and the IWCV score of Sec. 3.2 line by line, not to be fast.
+"""
+
+import math
+
+import numpy as np
+
+
+def log_pi(a, phi, k, sigma):
+    """Eq. (4): log N(a; k^T phi, sigma^2) for one step."""
+    mean = sum(k[i] * phi[i] for i in range(len(k)))
+    return -((a - mean) ** 2) / (2 * sigma**2) - math.log(
+        sigma * math.sqrt(2 * math.pi)
+    )
+
+
+def log_p_trajectory(phi_e, a_e, k, sigma):
+    """log prod_n pi(a_n | s_n; theta) of one episode (Eq. (1) without P_1, P_T)."""
+    return sum(log_pi(a_e[n], phi_e[n], k, sigma) for n in range(len(a_e)))
+
+
+def aiw_fit(phi, actions, returns, log_w, nu, mask=None):
+    """Eq. (7) with c_d = R'(d) w(d)^nu; no floor, no ridge."""
+    phi = np.asarray(phi, np.float64)
+    actions = np.asarray(actions, np.float64)
+    num_episodes, num_steps, b = phi.shape
+    if mask is None:
+        mask = np.ones(num_episodes, bool)
+    gram = np.zeros((b, b))
+    cross = np.zeros(b)
+    total = 0.0
+    for e in range(num_episodes):
+        if not mask[e]:
+            continue
+        c = returns[e] * math.exp(nu * log_w[e])
+        total += c
+        for n in range(num_steps):
+            for i in range(b):
+                cross[i] += c * actions[e, n] * phi[e, n, i]
+                for j in range(b):
+                    gram[i, j] += c * phi[e, n, i] * phi[e, n, j]
+    k = np.linalg.solve(gram, cross)
+    rss = 0.0
+    for e in range(num_episodes):
+        if not mask[e]:
+            continue
+        c = returns[e] * math.exp(nu * log_w[e])
+        for n in range(num_steps):
+            rss += c * (actions[e, n] - k @ phi[e, n]) ** 2
+    sigma = math.sqrt(rss / (num_steps * total))
+    return k, sigma
+
+
+def iwcv_scores(
+    phi,
+    actions,
+    returns_fit,
+    returns_eval,
+    log_p_behaviour,
+    log_w_current,
+    fold_ids,
+    nu_grid,
+    num_folds,
+    normalizer,
+    mask=None,
+):
+    """K-fold IWCV of Sec. 3.2 with the fitted policy's weight (DESIGN-NOTES 1)."""
+    num_episodes = len(returns_fit)
+    if mask is None:
+        mask = np.ones(num_episodes, bool)
+    scores = []
+    for nu in nu_grid:
+        fold_scores = []
+        pooled_num = pooled_den = 0.0
+        for fold in range(num_folds):
+            train = [mask[e] and fold_ids[e] != fold for e in range(num_episodes)]
+            k, sigma = aiw_fit(phi, actions, returns_fit, log_w_current, nu, train)
+            numerator = denominator = 0.0
+            count = 0
+            for e in range(num_episodes):
+                if not mask[e] or fold_ids[e] != fold:
+                    continue
+                log_p = log_p_trajectory(phi[e], actions[e], k, sigma)
+                w = math.exp(log_p - log_p_behaviour[e])
+                numerator += returns_eval[e] * w
+                denominator += w
+                count += 1
+            pooled_num += numerator
+            pooled_den += denominator
+            if normalizer == "stable":
+                fold_scores.append(numerator / denominator)
+            elif normalizer == "ordinary":
+                fold_scores.append(numerator / count)
+        if normalizer == "pooled":
+            scores.append(pooled_num / pooled_den)
+        else:
+            scores.append(sum(fold_scores) / num_folds)
+    return np.array(scores)

@@ -1,0 +1,55 @@
+"""The plate task of Sec. 3.3 against hand-computed steps."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from r3jax.tasks.plate import Plate, PlateState
+
+TASK = Plate()
+PARAMS = TASK.default_params()
+
+
+def _state(x, xdot):
+    return PlateState(obs=jnp.array([[x, xdot]]), reward=jnp.zeros(1))
+
+
+def test_step_matches_hand_computation():
+    # xdot' = 0.2 + 0.05 (-(0.5/3) 0.2 - 9.8 sin 0.1); x' = 0.3 + 0.05 xdot'.
+    nxt = TASK.step(_state(0.3, 0.2), jnp.array([0.1]), PARAMS)
+    xdot = 0.2 + 0.05 * (-(0.5 / 3) * 0.2 - 9.8 * math.sin(0.1))
+    x = 0.3 + 0.05 * xdot
+    reward = -(x**2) - 0.5 * xdot**2 - 0.1 * 0.1**2
+    np.testing.assert_allclose(nxt.obs, [[x, xdot]], rtol=1e-6)
+    np.testing.assert_allclose(nxt.reward, [reward], rtol=1e-6)
+
+
+def test_action_is_clipped_to_the_plate_range():
+    clipped = TASK.step(_state(0.0, 0.0), jnp.array([3.0]), PARAMS)
+    limit = TASK.step(_state(0.0, 0.0), jnp.array([math.pi / 4]), PARAMS)
+    np.testing.assert_allclose(clipped.obs, limit.obs, rtol=1e-7)
+    np.testing.assert_allclose(clipped.reward, limit.reward, rtol=1e-7)
+
+
+def test_reset_draws_from_the_documented_range():
+    keys = jax.random.split(jax.random.key(0), 256)
+    states = jax.jit(jax.vmap(TASK.reset, (0, None)))(keys, PARAMS)
+    assert states.obs.shape == (256, 1, 2)
+    x = np.asarray(states.obs[:, 0, 0])
+    assert x.min() >= -0.5 and x.max() <= 0.5 and np.ptp(x) > 0.9
+    np.testing.assert_array_equal(states.obs[:, 0, 1], 0.0)
+    np.testing.assert_array_equal(states.reward, 0.0)
+
+
+def test_params_are_traced():
+    # A different friction under the same compiled step changes the result.
+    step = jax.jit(TASK.step)
+    slow = step(_state(0.0, 1.0), jnp.zeros(1), PARAMS)
+    fast = step(
+        _state(0.0, 1.0), jnp.zeros(1), PARAMS._replace(friction=jnp.array(0.0))
+    )
+    assert float(fast.obs[0, 1]) == pytest.approx(1.0)
+    assert float(slow.obs[0, 1]) < 1.0

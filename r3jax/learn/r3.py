@@ -46,7 +46,7 @@ from r3jax.core.iwcv import (
 )
 from r3jax.core.policy import GaussianPolicy, linear_features
 from r3jax.core.returns import discounted_returns, transform_returns
-from r3jax.core.stats import EpisodeStats, episode_stats, trajectory_log_likelihood
+from r3jax.core.stats import episode_stats, trajectory_log_likelihood
 from r3jax.learn.buffer import Buffer, append, empty_buffer
 from r3jax.learn.rollout import collect, expected_return
 from r3jax.tasks.base import Task
@@ -188,6 +188,41 @@ class R3(NamedTuple):
     train: Callable[[jax.Array, Hyperparams], tuple[TrainState, Metrics]]
 
 
+def record_dataset(
+    key: jax.Array,
+    task: Task,
+    task_params: Any,
+    policy: GaussianPolicy,
+    features: Callable[[jax.Array], jax.Array],
+    num_episodes: int,
+    num_steps: int,
+    gamma: jax.Array,
+) -> Buffer:
+    """Collect a dataset ``D`` of ``M`` episodes with ``policy`` and summarise it.
+
+    Returns a :class:`Buffer` of ``M`` slots (all masked in, ``dataset_id``
+    0): per subsystem, the sufficient statistics, returns ``R(d)``, EM weights
+    ``R'(d)`` and ``log P(d; policy)``.
+    """
+    episodes = collect(
+        key, task, task_params, policy, features, num_episodes, num_steps
+    )
+    phi = features(episodes.obs)  # [M, N, A, b]
+    stats = jax.vmap(episode_stats, (2, 2), 1)(phi, episodes.actions)
+    returns = discounted_returns(episodes.rewards, gamma)  # [M, A]
+    log_p = jax.vmap(trajectory_log_likelihood, (1, 0, 0), 1)(
+        stats, policy.k, policy.sigma
+    )
+    return Buffer(
+        stats=stats,
+        returns=returns,
+        em_weights=transform_returns(returns),
+        log_p_behaviour=log_p,
+        dataset_id=jnp.zeros(num_episodes, jnp.int32),
+        mask=jnp.ones(num_episodes, bool),
+    )
+
+
 def _per_subsystem(tree):
     """Swap ``[C, A, ...]`` leaves to ``[A, C, ...]`` for a vmap over subsystems."""
     return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tree)
@@ -212,24 +247,6 @@ def make_r3(config: R3Config) -> R3:
             iteration=jnp.zeros((), jnp.int32),
             key=key_run,
             eval_key=key_eval,
-        )
-
-    def record(key, policy, hp) -> Buffer:
-        """Collect ``D^L`` and summarise it as a buffer of ``M`` episodes."""
-        episodes = collect(key, task, hp.task_params, policy, features, m, n)
-        phi = features(episodes.obs)  # [M, N, A, b]
-        stats = jax.vmap(episode_stats, (2, 2), 1)(phi, episodes.actions)
-        returns = discounted_returns(episodes.rewards, hp.gamma)  # [M, A]
-        log_p = jax.vmap(trajectory_log_likelihood, (1, 0, 0), 1)(
-            stats, policy.k, policy.sigma
-        )
-        return Buffer(
-            stats=stats,
-            returns=returns,
-            em_weights=transform_returns(returns),
-            log_p_behaviour=log_p,
-            dataset_id=jnp.zeros(m, jnp.int32),
-            mask=jnp.ones(m, bool),
         )
 
     def choose_and_fit(buffer, k, sigma, fold_ids, hp, sub):
@@ -259,7 +276,9 @@ def make_r3(config: R3Config) -> R3:
     def update(state: TrainState, hp: Hyperparams) -> tuple[TrainState, Metrics]:
         key, key_collect, key_folds = jax.random.split(state.key, 3)
         policy = state.policy
-        batch = record(key_collect, policy, hp)
+        batch = record_dataset(
+            key_collect, task, hp.task_params, policy, features, m, n, hp.gamma
+        )
         batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))
         buffer = append(state.buffer, batch, state.iteration * m)
 
@@ -324,5 +343,5 @@ __all__ = [
     "Metrics",
     "make_r3",
     "make_train",
-    "EpisodeStats",
+    "record_dataset",
 ]

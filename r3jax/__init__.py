@@ -11,12 +11,18 @@ Search", ECML PKDD 2009. The public API:
   and :func:`make_train`.
 """
 
-from r3jax.core.aiw import aiw_fit
-from r3jax.core.iwcv import iwcv_scores, stratified_folds
-from r3jax.core.policy import GaussianPolicy
-from r3jax.learn.r3 import R3Config, hyperparams, make_r3, make_train
-from r3jax.learn.rollout import expected_return
-from r3jax.tasks.plate import Plate
+from r3jax._xla import ensure_cpu_flags, quiet_cpu_cache_warnings
+
+# Before JAX loads: both settings are read when its backend starts.
+quiet_cpu_cache_warnings()
+ensure_cpu_flags()
+
+from r3jax.core.aiw import aiw_fit  # noqa: E402
+from r3jax.core.iwcv import iwcv_scores, stratified_folds  # noqa: E402
+from r3jax.core.policy import GaussianPolicy  # noqa: E402
+from r3jax.learn.r3 import R3Config, hyperparams, make_r3, make_train  # noqa: E402
+from r3jax.learn.rollout import expected_return  # noqa: E402
+from r3jax.tasks.plate import Plate  # noqa: E402
 
 __all__ = [
     "aiw_fit",

@@ -61,7 +61,8 @@ class Plate:
         return "Plate()"
 
     def default_params(self) -> PlateParams:
-        return jax.tree.map(jnp.asarray, PlateParams())
+        # Field by field: a tuple default is one array, not a pytree of scalars.
+        return PlateParams(*(jnp.asarray(value) for value in PlateParams()))
 
     def reset(self, key: jax.Array, params: PlateParams) -> PlateState:
         low = jnp.asarray(params.init_low)

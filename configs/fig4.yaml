@@ -1,0 +1,24 @@
+# Fig. 4 (Sec. 3.3): one AIW(nu) update from D^{L-1} alone, on the ball-on-plate
+# task. (a) the true expected return J(theta_{L+1}(nu)); (b) its 5-fold IWCV
+# estimate. theta_L = (k = (0.5, 0.5), sigma = 0.2); theta_{L-1} = k_L - beta,
+# beta ~ U[0, 0.2]^2, same sigma.
+experiment: fig4
+seed: 0
+trials: 20
+episodes: [5, 20]          # M, one compiled cell each
+steps: 20                  # N
+gamma: 0.95
+folds: 5                   # K
+nu_grid: [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0]
+# The paper's "stable" normaliser is flat in nu with M = K = 5 (one validation
+# episode per fold); "pooled" self-normalises over all folds at once. All three
+# normalisers are computed and stored; this one is plotted and summarised.
+normalizer: pooled
+eval_episodes: 1000        # Monte Carlo episodes per true J, common random numbers
+sigma_floor: 0.001
+target_k: [0.5, 0.5]
+target_sigma: 0.2
+perturbation: 0.2
+task:                      # P_1, not stated in the paper: x ~ U[-0.5, 0.5], at rest
+  init_low: [-0.5, 0.0]
+  init_high: [0.5, 0.0]

@@ -1,0 +1,142 @@
+"""``r3jax run CONFIG.yaml [--out DIR] [--set key=value ...] [--force]``.
+
+Exit status: 0 on success, 2 for a bad config or command line (one line on
+stderr, naming the file and key), 130 after Ctrl-C (finished cells are kept and
+the next run resumes from them), 1 for anything else.
+"""
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from r3jax.runner.config import ConfigError, load, to_mapping
+from r3jax.runner.store import RunDirectory, RunDirectoryError
+
+#: Where JAX's persistent compilation cache lives unless --cache-dir or
+#: R3JAX_CACHE_DIR says otherwise; "none" switches the cache off.
+DEFAULT_CACHE_DIR = Path.home() / ".cache" / "r3jax" / "jax"
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # exit status 2 with a one-line message
+        self.exit(2, f"r3jax: error: {message}\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="r3jax", description=__doc__.split("\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="run the experiment a YAML config describes")
+    run.add_argument("config", help="path of a YAML config (see configs/)")
+    run.add_argument("--out", help="run directory (default: runs/<config name>)")
+    run.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key (YAML value); repeatable",
+    )
+    run.add_argument(
+        "--force",
+        action="store_true",
+        help="recompute every cell, discarding the directory's results",
+    )
+    run.add_argument(
+        "--cache-dir",
+        default=os.environ.get("R3JAX_CACHE_DIR"),
+        help=f"JAX compilation cache (default {DEFAULT_CACHE_DIR}; "
+        "'none' disables; env R3JAX_CACHE_DIR)",
+    )
+    run.add_argument("--quiet", action="store_true", help="print only the final table")
+    return parser
+
+
+def enable_compilation_cache(cache_dir: str | None) -> str | None:
+    """Turn on JAX's persistent compilation cache; returns its directory."""
+    import jax
+
+    if cache_dir and cache_dir.lower() == "none":
+        return None
+    path = Path(cache_dir) if cache_dir else DEFAULT_CACHE_DIR
+    path.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return str(path)
+
+
+def run(args) -> int:
+    start = time.perf_counter()
+    config = load(args.config, tuple(args.set))
+    resolved = to_mapping(config)
+
+    def report(message):
+        if not args.quiet:
+            print(f"[{time.perf_counter() - start:6.1f} s] {message}", flush=True)
+
+    # Importing JAX and building the task can still reject the config (task
+    # parameters), so both happen before the run directory is touched.
+    import r3jax  # noqa: F401  (sets the XLA CPU flags before JAX starts)
+    from r3jax.runner import experiments, plots, summary
+
+    task, task_params = experiments.make_task(config, args.config)
+    cache = enable_compilation_cache(args.cache_dir)
+    out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
+    directory = RunDirectory(out, resolved, force=args.force)
+    report(
+        f"{config.experiment}: run directory {out}"
+        + (f", compilation cache {cache}" if cache else "")
+    )
+
+    cells, timings = {}, {}
+    for m in config.episodes:
+        name = experiments.cell_name(m)
+        if directory.has_cell(name):
+            arrays, compile_s, run_s = directory.load_cell(name)
+            report(f"{config.experiment} {name}: already done, skipped")
+        else:
+            result = experiments.run_cell(config, task, task_params, m, report)
+            arrays, compile_s, run_s = result
+            directory.save_cell(name, arrays, compile_s, run_s)
+            report(
+                f"{config.experiment} {name}: done (compile {compile_s:.1f} s, "
+                f"run {run_s:.1f} s)"
+            )
+        cells[name] = arrays
+        timings[name] = {"compile_seconds": compile_s, "run_seconds": run_s}
+
+    result = summary.summarise(config, cells)
+    result["trials"] = config.trials
+    result["timing"] = {
+        "cells": timings,
+        "process_seconds": time.perf_counter() - start,
+    }
+    pngs = directory.finish(
+        cells, result, lambda path: plots.plot(result, path, config.trials)
+    )
+    report(
+        f"wrote {out / 'summary.json'}, {out / 'arrays.npz'} and "
+        f"{', '.join(p.name for p in pngs)}"
+    )
+    print(summary.table(result))
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return run(args)
+    except (ConfigError, RunDirectoryError) as error:
+        print(f"r3jax: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(
+            "r3jax: interrupted; finished cells are kept, rerun to resume",
+            file=sys.stderr,
+        )
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,333 @@
+"""Experiment configs: YAML files loaded into frozen, typed dataclasses.
+
+Every key a config file may hold is a field below, with the type it must have
+and a default. Unknown keys, wrong types and out-of-range values raise
+:class:`ConfigError`, whose message names the file and the key. The keys that
+the paper leaves open (DESIGN-NOTES item 9) are documented at their fields.
+
+Two kinds of experiment:
+
+* one-step (``fig4``, ``fig5``; :class:`OneStepConfig`): a fixed target policy
+  ``theta_L`` and one dataset ``D^{L-1}`` from a perturbed policy ``theta_{L-1}``;
+* iterated (``fig6``, ``fig9``; :class:`IteratedConfig`): whole R^3 runs in
+  several scenarios (NIW, IW, R3, or any fixed ``nu=<value>``).
+"""
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A bad config: the message names the file and the offending key."""
+
+    def __init__(self, source: str, key: str | None, message: str):
+        self.source, self.key = source, key
+        where = f"{source}: key '{key}'" if key else source
+        super().__init__(f"{where}: {message}")
+
+
+EXPERIMENTS = ("fig4", "fig5", "fig6", "fig9")
+NORMALIZERS = ("stable", "ordinary", "pooled")
+TENTH_GRID = tuple(round(0.1 * i, 1) for i in range(11))
+
+
+@dataclass(frozen=True)
+class BaseConfig:
+    """Keys shared by every experiment.
+
+    Attributes:
+      experiment: ``fig4``, ``fig5``, ``fig6`` or ``fig9``.
+      seed: root of every random number of the run; the same config and seed
+        reproduce identical arrays.
+      trials: independent repetitions (the paper uses 20, or 10 for Fig. 9).
+      episodes: the values of ``M`` to sweep; each is one compiled cell.
+      steps: ``N``, steps per episode.
+      gamma: discount factor.
+      folds: ``K`` of the K-fold IWCV; must divide every ``M``.
+      nu_grid: IWCV candidates for ``nu``, each in [0, 1].
+      normalizer: IWCV normaliser ``stable`` (the paper's), ``ordinary`` or
+        ``pooled``. ``stable`` degenerates with one validation episode per
+        fold (DESIGN-NOTES item 2), so the shipped configs use ``pooled``.
+      eval_episodes: Monte Carlo episodes per estimate of the true expected
+        return ``J(theta)`` (common random numbers across candidates).
+      sigma_floor: lower bound on every learned ``sigma``.
+      task: overrides of the task's parameters, by field name (for the plate:
+        ``init_low``/``init_high`` bound the initial state ``(x, xdot)``).
+      devices: shard the trial axis over this many devices (``auto`` for all).
+    """
+
+    experiment: str
+    seed: int = 0
+    trials: int = 20
+    episodes: tuple[int, ...] = (5, 20)
+    steps: int = 20
+    gamma: float = 0.95
+    folds: int = 5
+    nu_grid: tuple[float, ...] = TENTH_GRID
+    normalizer: str = "pooled"
+    eval_episodes: int = 300
+    sigma_floor: float = 1e-3
+    task: dict[str, Any] = field(default_factory=dict)
+    devices: int | str = 1
+
+    @property
+    def task_name(self) -> str:
+        return "wam" if self.experiment == "fig9" else "plate"
+
+
+@dataclass(frozen=True)
+class OneStepConfig(BaseConfig):
+    """Figs. 4 and 5: AIW(nu) fitted once, from ``D^{L-1}`` alone (Sec. 3.3).
+
+    Attributes:
+      target_k: gains ``k_L`` of the fixed target policy ``theta_L``.
+      target_sigma: its ``sigma_L`` (shared by ``theta_{L-1}``).
+      perturbation: ``k_{L-1} = k_L - beta`` with ``beta ~ U[0, perturbation]``
+        elementwise.
+    """
+
+    target_k: tuple[float, ...] = (0.5, 0.5)
+    target_sigma: float = 0.2
+    perturbation: float = 0.2
+
+
+@dataclass(frozen=True)
+class IteratedConfig(BaseConfig):
+    """Figs. 6 and 9: whole R^3 runs in several scenarios.
+
+    Attributes:
+      iterations: RWR iterations per run (not stated in the paper).
+      scenarios: ``NIW`` (nu = 0), ``IW`` (nu = 1), ``R3`` (nu by IWCV), or
+        ``nu=<value>`` for any fixed flattening.
+      init_k: the initial gains are ``k ~ U[init_k[0], init_k[1]]`` elementwise
+        (the paper's Sec. 4 draws U[0, 0.1]; Sec. 3.3 does not say, and we
+        use the same range for the plate).
+      init_sigma: initial ``sigma`` (0.2 in Sec. 4).
+      chunk: iterations per compiled call; progress is reported between calls.
+        0 runs the whole run in one call.
+    """
+
+    iterations: int = 30
+    scenarios: tuple[str, ...] = ("NIW", "IW", "R3")
+    init_k: tuple[float, ...] = (0.0, 0.1)
+    init_sigma: float = 0.2
+    chunk: int = 0
+
+
+CONFIG_CLASSES = {
+    "fig4": OneStepConfig,
+    "fig5": OneStepConfig,
+    "fig6": IteratedConfig,
+    "fig9": IteratedConfig,
+}
+
+
+def scenario_nu(name: str) -> float | None:
+    """The fixed ``nu`` of a scenario name, or ``None`` for IWCV (``R3``)."""
+    fixed = {"NIW": 0.0, "IW": 1.0, "R3": None}
+    if name in fixed:
+        return fixed[name]
+    if name.startswith("nu="):
+        return float(name[3:])
+    raise ValueError(name)
+
+
+def _check_type(value: Any, hint: Any, path: str) -> Any:
+    """Coerce ``value`` to the type ``hint`` or raise ``TypeError``."""
+    origin = typing.get_origin(hint)
+    if hint is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        for option in typing.get_args(hint):
+            try:
+                return _check_type(value, option, path)
+            except TypeError:
+                pass
+        names = " or ".join(_type_name(o) for o in typing.get_args(hint))
+        raise TypeError(f"must be {names}, got {value!r}")
+    if origin is tuple:
+        item = typing.get_args(hint)[0]
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            value = [value]
+        if not isinstance(value, list | tuple):
+            raise TypeError(f"must be a list of {_type_name(item)}, got {value!r}")
+        return tuple(_check_type(v, item, path) for v in value)
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise TypeError(f"must be a mapping, got {value!r}")
+        return dict(value)
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise TypeError(f"must be true or false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise TypeError(f"must be an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise TypeError(f"must be a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise TypeError(f"must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported type {hint}")
+
+
+def _type_name(hint: Any) -> str:
+    return getattr(hint, "__name__", str(hint))
+
+
+def _validate(config: BaseConfig, source: str) -> None:
+    def fail(key, message):
+        raise ConfigError(source, key, message)
+
+    for key in ("trials", "steps", "eval_episodes") + (
+        ("iterations",) if isinstance(config, IteratedConfig) else ()
+    ):
+        if getattr(config, key) < 1:
+            fail(key, f"must be a positive integer, got {getattr(config, key)}")
+    if not config.episodes or any(m < 1 for m in config.episodes):
+        fail("episodes", f"must be positive integers, got {list(config.episodes)}")
+    if config.folds < 2:
+        fail("folds", f"K must be at least 2, got {config.folds}")
+    for m in config.episodes:
+        if m % config.folds:
+            fail("episodes", f"M = {m} is not divisible by K = {config.folds} folds")
+    if not config.nu_grid or any(not 0.0 <= nu <= 1.0 for nu in config.nu_grid):
+        fail("nu_grid", f"every nu must lie in [0, 1], got {list(config.nu_grid)}")
+    if config.normalizer not in NORMALIZERS:
+        fail(
+            "normalizer",
+            f"must be one of {', '.join(NORMALIZERS)}, got {config.normalizer!r}",
+        )
+    if not 0.0 < config.gamma <= 1.0:
+        fail("gamma", f"must lie in (0, 1], got {config.gamma}")
+    if config.sigma_floor <= 0:
+        fail("sigma_floor", f"must be positive, got {config.sigma_floor}")
+    if isinstance(config.devices, str) and config.devices != "auto":
+        fail("devices", f"must be 'auto' or a positive integer, got {config.devices!r}")
+    if isinstance(config.devices, int) and config.devices < 1:
+        fail("devices", f"must be 'auto' or a positive integer, got {config.devices}")
+    if isinstance(config, OneStepConfig):
+        if config.target_sigma <= 0:
+            fail("target_sigma", f"must be positive, got {config.target_sigma}")
+        if config.perturbation < 0:
+            fail("perturbation", f"must be non-negative, got {config.perturbation}")
+    if isinstance(config, IteratedConfig):
+        if not config.scenarios:
+            fail("scenarios", "must name at least one scenario")
+        for name in config.scenarios:
+            try:
+                nu = scenario_nu(name)
+            except ValueError:
+                fail(
+                    "scenarios",
+                    f"unknown scenario {name!r}: use NIW, IW, R3 or nu=<value>",
+                )
+            if nu is not None and not 0.0 <= nu <= 1.0:
+                fail("scenarios", f"{name}: nu must lie in [0, 1]")
+        if len(set(config.scenarios)) != len(config.scenarios):
+            fail("scenarios", f"names repeat: {list(config.scenarios)}")
+        if len(config.init_k) != 2 or config.init_k[0] > config.init_k[1]:
+            fail(
+                "init_k",
+                f"must be [low, high] with low <= high, got {list(config.init_k)}",
+            )
+        if config.init_sigma <= 0:
+            fail("init_sigma", f"must be positive, got {config.init_sigma}")
+        if config.chunk < 0:
+            fail("chunk", f"must be 0 or a positive integer, got {config.chunk}")
+
+
+def from_mapping(raw: Any, source: str = "<config>") -> BaseConfig:
+    """Build and validate a config from a parsed YAML mapping."""
+    if not isinstance(raw, dict):
+        raise ConfigError(source, None, "the file must hold a YAML mapping of keys")
+    experiment = raw.get("experiment")
+    if experiment is None:
+        raise ConfigError(source, "experiment", f"is required: one of {EXPERIMENTS}")
+    if experiment not in CONFIG_CLASSES:
+        raise ConfigError(
+            source,
+            "experiment",
+            f"unknown experiment {experiment!r}: one of {', '.join(EXPERIMENTS)}",
+        )
+    cls = CONFIG_CLASSES[experiment]
+    hints = typing.get_type_hints(cls)
+    known = {f.name for f in dataclasses.fields(cls)}
+    values = {}
+    for key, value in raw.items():
+        if key not in known:
+            raise ConfigError(source, key, f"unknown key for experiment {experiment}")
+        try:
+            values[key] = _check_type(value, hints[key], key)
+        except TypeError as error:
+            raise ConfigError(source, key, str(error)) from None
+    config = cls(**values)
+    _validate(config, source)
+    return config
+
+
+def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
+    """Read a YAML config file and apply ``key=value`` overrides (``--set``).
+
+    An override's value is parsed as YAML (``trials=4``, ``episodes=[5]``);
+    dotted keys reach into the ``task`` mapping (``task.init_high=[1, 0]``).
+    """
+    source = str(path)
+    try:
+        text = Path(path).read_text()
+    except OSError as error:
+        message = f"cannot read the file ({error.strerror})"
+        raise ConfigError(source, None, message) from None
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ConfigError(source, None, f"malformed YAML{where}") from None
+    raw = {} if raw is None else raw
+    if not isinstance(raw, dict):
+        raise ConfigError(source, None, "the file must hold a YAML mapping of keys")
+    for item in overrides:
+        key, sep, text_value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(source, None, f"--set {item!r}: expected key=value")
+        try:
+            value = yaml.safe_load(text_value)
+        except yaml.YAMLError:
+            raise ConfigError(
+                source, key, f"--set value {text_value!r} is not valid YAML"
+            ) from None
+        head, _, sub = key.partition(".")
+        cls = CONFIG_CLASSES.get(raw.get("experiment"), BaseConfig)
+        if head not in {f.name for f in dataclasses.fields(cls)}:
+            raise ConfigError(source, key, "--set names no key of this config")
+        if sub:
+            if head != "task":
+                raise ConfigError(source, key, "--set: only 'task' has sub-keys")
+            raw["task"] = {**(raw.get("task") or {}), sub: value}
+        else:
+            raw[head] = value
+    return from_mapping(raw, source)
+
+
+def to_mapping(config: BaseConfig) -> dict[str, Any]:
+    """The resolved config as plain YAML-able data (every key, defaults too)."""
+
+    def plain(value):
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+
+    return {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(config)}

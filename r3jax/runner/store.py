@@ -1,0 +1,132 @@
+"""The run directory: atomic files, finished cells, and resumption.
+
+Layout of ``runs/<name>/``::
+
+    config.yaml        the resolved config (every key, defaults included)
+    cells/M5.npz       raw arrays of one finished cell, with its timings
+    arrays.npz         all cells' arrays, keys "<cell>/<name>" (e.g. "M5/nu")
+    summary.json       means, standard errors and timings; written last
+    *.png              one figure per panel
+
+Every file is written to a temporary name in the same directory and then
+renamed, so a crash or Ctrl-C leaves either the old file or the new one, never
+half of one. A run is complete exactly when ``summary.json`` exists. Rerunning
+the same config into the same directory skips the cells in ``cells/``; a
+different config there is refused unless ``--force`` is given, which starts the
+directory afresh.
+"""
+
+import io
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+
+class RunDirectoryError(RuntimeError):
+    """The run directory cannot be used as asked (the message says why)."""
+
+
+def atomic_write(path: Path, write: Callable, binary: bool = True) -> None:
+    """Write ``path`` through ``write(file)`` on a temporary file, then rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as handle:
+            write(handle)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+class RunDirectory:
+    """A run directory bound to one resolved config."""
+
+    def __init__(self, path: Path, config: dict, force: bool = False):
+        self.path = Path(path)
+        self.config = config
+        self.cells_dir = self.path / "cells"
+        existing = self.path / "config.yaml"
+        if force and self.path.exists():
+            for child in ("summary.json", "arrays.npz"):
+                (self.path / child).unlink(missing_ok=True)
+            shutil.rmtree(self.cells_dir, ignore_errors=True)
+        elif existing.exists():
+            previous = yaml.safe_load(existing.read_text())
+            if previous != config:
+                changed = sorted(
+                    key
+                    for key in set(previous or {}) | set(config)
+                    if (previous or {}).get(key) != config.get(key)
+                )
+                raise RunDirectoryError(
+                    f"{self.path} holds a run of a different config (keys differ: "
+                    f"{', '.join(changed)}); pass --force to start it afresh, or "
+                    "choose another --out"
+                )
+        elif self.path.exists() and any(self.path.iterdir()):
+            raise RunDirectoryError(
+                f"{self.path} exists and is not an r3jax run directory; pass --force "
+                "to use it anyway, or choose another --out"
+            )
+        text = yaml.safe_dump(config, sort_keys=False)
+        atomic_write(existing, lambda f: f.write(text), binary=False)
+
+    def cell_path(self, name: str) -> Path:
+        return self.cells_dir / f"{name}.npz"
+
+    def has_cell(self, name: str) -> bool:
+        return self.cell_path(name).exists()
+
+    def save_cell(self, name: str, arrays: dict, compile_s: float, run_s: float):
+        payload = dict(
+            arrays,
+            _compile_seconds=np.float64(compile_s),
+            _run_seconds=np.float64(run_s),
+        )
+        data = _npz_bytes(payload)
+        atomic_write(self.cell_path(name), lambda f: f.write(data))
+
+    def load_cell(self, name: str) -> tuple[dict[str, np.ndarray], float, float]:
+        with np.load(self.cell_path(name)) as stored:
+            arrays = {k: stored[k] for k in stored.files if not k.startswith("_")}
+            return (
+                arrays,
+                float(stored["_compile_seconds"]),
+                float(stored["_run_seconds"]),
+            )
+
+    def finish(
+        self,
+        cells: dict[str, dict[str, np.ndarray]],
+        summary: dict,
+        write_plots: Callable[[Path], list[Path]],
+    ) -> list[Path]:
+        """Write ``arrays.npz``, the plots and, last, ``summary.json``."""
+        flat = {
+            f"{cell}/{key}": value
+            for cell, arrays in cells.items()
+            for key, value in arrays.items()
+        }
+        data = _npz_bytes(flat)
+        atomic_write(self.path / "arrays.npz", lambda f: f.write(data))
+        pngs = write_plots(self.path)
+        text = json.dumps(summary, indent=1)
+        atomic_write(self.path / "summary.json", lambda f: f.write(text), binary=False)
+        return pngs

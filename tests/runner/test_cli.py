@@ -1,0 +1,257 @@
+"""The ``r3jax run`` command end to end: outputs, errors, resume, reproducibility."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from r3jax.runner import cli, experiments
+
+REPO = Path(__file__).parents[2]
+TINY = """\
+experiment: {experiment}
+trials: 2
+episodes: [5, 10]
+steps: 5
+eval_episodes: 4
+nu_grid: [0.0, 0.5, 1.0]
+"""
+TINY_ITERATED = TINY + "iterations: 2\n"
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(scope="session")
+def cache_dir(tmp_path_factory):
+    """One persistent compilation cache for the whole session: compile once."""
+    return str(tmp_path_factory.mktemp("jax-cache"))
+
+
+@pytest.fixture
+def run(cache_dir, capsys):
+    """``run(config_path, out, *extra) -> (status, stdout, stderr)``, in process."""
+
+    def invoke(config, out, *extra):
+        status = cli.main(
+            ["run", str(config), "--out", str(out), "--cache-dir", cache_dir, *extra]
+        )
+        captured = capsys.readouterr()
+        return status, captured.out, captured.err
+
+    return invoke
+
+
+def _config(tmp_path, experiment="fig6", extra=""):
+    text = (TINY_ITERATED if experiment in ("fig6", "fig9") else TINY).format(
+        experiment=experiment
+    )
+    path = tmp_path / f"{experiment}.yaml"
+    path.write_text(text + extra)
+    return path
+
+
+def _arrays(out):
+    with np.load(out / "arrays.npz") as stored:
+        return {key: stored[key] for key in stored.files}
+
+
+@pytest.fixture(scope="module")
+def fig6_run(tmp_path_factory, cache_dir):
+    tmp = tmp_path_factory.mktemp("fig6")
+    config = _config(tmp)
+    out = tmp / "run"
+    assert (
+        cli.main(
+            ["run", str(config), "--out", str(out), "--cache-dir", cache_dir, "--quiet"]
+        )
+        == 0
+    )
+    return config, out
+
+
+def test_fig6_outputs(fig6_run):
+    _, out = fig6_run
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["experiment"] == "fig6" and summary["iterations"] == 2
+    assert summary["M"] == [5, 10]
+    for m in ("5", "10"):
+        assert set(summary["return"][m]) == {"NIW", "IW", "R3"}
+        assert len(summary["return"][m]["R3"]) == 2
+        assert len(summary["nu_chosen"][m]) == 2
+    assert set(summary["timing"]["cells"]) == {"M5", "M10"}
+    arrays = _arrays(out)
+    assert arrays["M5/expected_return"].shape == (3, 2, 2, 1)  # [S, T, L, A]
+    assert arrays["M10/iwcv"].shape == (3, 2, 2, 1, 3)
+    for name in ("fig6_M5.png", "fig6_M10.png"):
+        assert (out / name).read_bytes().startswith(PNG_MAGIC)
+    assert (out / "config.yaml").exists()
+
+
+def test_same_config_and_seed_reproduce_identical_arrays(fig6_run, run, tmp_path):
+    config, out = fig6_run
+    status, _, _ = run(config, tmp_path / "again", "--quiet")
+    assert status == 0
+    first, second = _arrays(out), _arrays(tmp_path / "again")
+    assert first.keys() == second.keys()
+    for key in first:
+        np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+
+
+def test_resume_skips_finished_cells_and_force_recomputes(fig6_run, run, tmp_path):
+    config, out = fig6_run
+    status, stdout, _ = run(config, out)
+    assert status == 0
+    assert stdout.count("already done, skipped") == 2
+    (out / "cells" / "M10.npz").unlink()
+    status, stdout, _ = run(config, out)
+    assert stdout.count("already done, skipped") == 1 and "M10: done" in stdout
+    status, stdout, _ = run(config, out, "--force")
+    assert status == 0 and "skipped" not in stdout
+
+
+def test_interrupt_keeps_finished_cells_and_the_next_run_resumes(
+    run, tmp_path, monkeypatch
+):
+    config, out = _config(tmp_path), tmp_path / "run"
+    real = experiments.run_cell
+    calls = []
+
+    def interrupted_after_first_cell(*args, **kwargs):
+        calls.append(args[3])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(experiments, "run_cell", interrupted_after_first_cell)
+    status, _, stderr = run(config, out, "--quiet")
+    assert status == 130 and "rerun to resume" in stderr
+    assert (out / "cells" / "M5.npz").exists()
+    assert not (out / "summary.json").exists() and not (out / "arrays.npz").exists()
+    monkeypatch.setattr(experiments, "run_cell", real)
+    status, stdout, _ = run(config, out)
+    assert status == 0 and "M5: already done" in stdout
+    assert (out / "summary.json").exists()
+
+
+def test_set_overrides_reach_the_run(run, tmp_path):
+    config, out = _config(tmp_path), tmp_path / "run"
+    status, _, _ = run(
+        config,
+        out,
+        "--quiet",
+        "--set",
+        "episodes=[5]",
+        "--set",
+        "scenarios=[NIW, nu=0.5]",
+    )
+    assert status == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["M"] == [5] and set(summary["return"]["5"]) == {"NIW", "nu=0.5"}
+    assert "episodes:\n- 5\n" in (out / "config.yaml").read_text()
+
+
+def test_a_different_config_is_refused_in_the_same_directory(fig6_run, run):
+    config, out = fig6_run
+    status, _, stderr = run(config, out, "--set", "trials=3")
+    assert status == 2 and "different config" in stderr and "trials" in stderr
+
+
+@pytest.mark.parametrize("experiment", ["fig4", "fig5"])
+def test_one_step_experiments(run, tmp_path, experiment):
+    config, out = _config(tmp_path, experiment), tmp_path / "run"
+    status, stdout, _ = run(config, out)
+    assert status == 0
+    summary = json.loads((out / "summary.json").read_text())
+    if experiment == "fig4":
+        assert summary["nu"] == [0.0, 0.5, 1.0] and summary["M"] == [5, 10]
+        assert len(summary["true_return"]["5"]) == 3 and len(summary["iwcv"]["10"]) == 3
+        pngs = ["fig4a_true_return.png", "fig4b_iwcv.png"]
+    else:
+        assert set(summary["return"]) == {"NIW", "IW", "AIW+IWCV"}
+        assert len(summary["return"]["IW"]) == 2
+        pngs = ["fig5.png"]
+    for name in pngs:
+        assert (out / name).read_bytes().startswith(PNG_MAGIC)
+
+
+BAD_INPUTS = {
+    "unknown key": ("experiment: fig6\nbogus: 1\n", (), "'bogus'"),
+    "wrong type": ("experiment: fig6\ntrials: x\n", (), "'trials'"),
+    "nu range": ("experiment: fig6\nnu_grid: [2]\n", (), "'nu_grid'"),
+    "K < 2": ("experiment: fig6\nfolds: 1\n", (), "'folds'"),
+    "M % K": ("experiment: fig6\nepisodes: [7]\n", (), "'episodes'"),
+    "non-positive": ("experiment: fig6\nsteps: 0\n", (), "'steps'"),
+    "experiment": ("experiment: fig8\n", (), "'experiment'"),
+    "scenario": ("experiment: fig6\nscenarios: [XX]\n", (), "'scenarios'"),
+    "malformed": ("experiment: [fig6\n", (), "malformed YAML"),
+    "--set": ("experiment: fig6\n", ("--set", "nope=1"), "'nope'"),
+    "task parameter": ("experiment: fig6\ntask: {mass: [1, 2]}\n", (), "'task.mass'"),
+    "task unknown": ("experiment: fig6\ntask: {colour: 1}\n", (), "'task.colour'"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_INPUTS))
+def test_bad_input_exits_2_with_one_line_and_no_run_directory(run, tmp_path, case):
+    text, extra, needle = BAD_INPUTS[case]
+    config = tmp_path / "bad.yaml"
+    config.write_text(text)
+    status, stdout, stderr = run(config, tmp_path / "out", *extra)
+    assert status == 2
+    assert stderr.count("\n") == 1 and needle in stderr and str(config) in stderr
+    assert "Traceback" not in stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_missing_file_in_a_subprocess_has_no_traceback(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "r3jax",
+            "run",
+            str(tmp_path / "missing.yaml"),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    assert "missing.yaml" in result.stderr and "cannot read" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_smoke_config_through_the_console_command(tmp_path, cache_dir):
+    """The shipped smoke sweep, as a user runs it: a fresh process."""
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "r3jax",
+            "run",
+            str(REPO / "configs" / "smoke.yaml"),
+            "--out",
+            str(tmp_path / "smoke"),
+            "--cache-dir",
+            cache_dir,
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "compiling" in result.stdout and "R3" in result.stdout
+    summary = json.loads((tmp_path / "smoke" / "summary.json").read_text())
+    assert summary["experiment"] == "fig6"
+    assert (tmp_path / "smoke" / "fig6_M5.png").read_bytes().startswith(PNG_MAGIC)

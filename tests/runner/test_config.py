@@ -1,0 +1,119 @@
+"""Config loading: every shipped config, and every kind of bad input."""
+
+from pathlib import Path
+
+import pytest
+
+from r3jax.runner.config import ConfigError, IteratedConfig, load, to_mapping
+
+CONFIGS = sorted((Path(__file__).parents[2] / "configs").glob("*.yaml"))
+
+
+def test_configs_are_shipped():
+    names = {path.stem for path in CONFIGS}
+    assert {"fig4", "fig5", "fig6", "smoke"} <= names
+
+
+@pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
+def test_every_shipped_config_loads(path):
+    config = load(path)
+    assert config.experiment in ("fig4", "fig5", "fig6", "fig9")
+    assert load(path) == config
+    mapping = to_mapping(config)
+    assert mapping["experiment"] == config.experiment
+
+
+def _write(tmp_path, text, name="bad.yaml"):
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+BAD = {
+    "unknown key": ("experiment: fig6\ntrails: 3\n", "trails", "unknown key"),
+    "wrong type": ("experiment: fig6\ntrials: many\n", "trials", "must be an integer"),
+    "float for int": ("experiment: fig6\nsteps: 2.5\n", "steps", "must be an integer"),
+    "nu above 1": ("experiment: fig6\nnu_grid: [0.0, 1.5]\n", "nu_grid", "[0, 1]"),
+    "nu below 0": ("experiment: fig4\nnu_grid: [-0.1]\n", "nu_grid", "[0, 1]"),
+    "K below 2": ("experiment: fig6\nfolds: 1\nepisodes: [5]\n", "folds", "at least 2"),
+    "M not divisible": (
+        "experiment: fig5\nepisodes: [5, 12]\n",
+        "episodes",
+        "not divisible",
+    ),
+    "zero trials": ("experiment: fig6\ntrials: 0\n", "trials", "positive"),
+    "zero iterations": ("experiment: fig6\niterations: 0\n", "iterations", "positive"),
+    "negative steps": ("experiment: fig4\nsteps: -3\n", "steps", "positive"),
+    "unknown experiment": ("experiment: fig7\n", "experiment", "unknown experiment"),
+    "missing experiment": ("trials: 3\n", "experiment", "required"),
+    "unknown scenario": (
+        "experiment: fig6\nscenarios: [NIW, R4]\n",
+        "scenarios",
+        "unknown scenario",
+    ),
+    "scenario nu range": (
+        "experiment: fig6\nscenarios: [nu=2]\n",
+        "scenarios",
+        "[0, 1]",
+    ),
+    "key of another experiment": (
+        "experiment: fig4\niterations: 3\n",
+        "iterations",
+        "unknown key",
+    ),
+    "unknown normaliser": (
+        "experiment: fig6\nnormalizer: median\n",
+        "normalizer",
+        "one of",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_values_name_file_and_key(tmp_path, case):
+    text, key, message = BAD[case]
+    path = _write(tmp_path, text)
+    with pytest.raises(ConfigError) as error:
+        load(path)
+    assert error.value.key == key
+    assert str(path) in str(error.value) and f"'{key}'" in str(error.value)
+    assert message in str(error.value)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="cannot read"):
+        load(tmp_path / "nowhere.yaml")
+
+
+def test_malformed_yaml(tmp_path):
+    path = _write(tmp_path, "experiment: fig6\ntrials: [3\n")
+    with pytest.raises(ConfigError, match="malformed YAML at line"):
+        load(path)
+
+
+def test_not_a_mapping(tmp_path):
+    with pytest.raises(ConfigError, match="mapping"):
+        load(_write(tmp_path, "- fig6\n"))
+
+
+def test_set_overrides(tmp_path):
+    path = _write(tmp_path, "experiment: fig6\ntrials: 3\n")
+    config = load(path, ("trials=4", "episodes=[10]", "task.init_high=[1.0, 0.0]"))
+    assert isinstance(config, IteratedConfig)
+    assert config.trials == 4 and config.episodes == (10,)
+    assert config.task == {"init_high": [1.0, 0.0]}
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("trails=4", "names no key"),
+        ("trials", "key=value"),
+        ("trials=0", "positive"),
+        ("seed.x=1", "only 'task'"),
+    ],
+)
+def test_bad_set(tmp_path, override, message):
+    path = _write(tmp_path, "experiment: fig6\n")
+    with pytest.raises(ConfigError, match=message):
+        load(path, (override,))

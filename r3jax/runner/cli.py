@@ -48,7 +48,31 @@ def _parser() -> argparse.ArgumentParser:
         help=f"JAX compilation cache (default {DEFAULT_CACHE_DIR}; "
         "'none' disables; env R3JAX_CACHE_DIR)",
     )
+    run.add_argument(
+        "--devices",
+        help="shard trials over 'auto' or N devices "
+        "(overrides the config's devices key)",
+    )
     run.add_argument("--quiet", action="store_true", help="print only the final table")
+    group = run.add_argument_group(
+        "multi-host", "call jax.distributed.initialize (see README, Scaling out)"
+    )
+    group.add_argument(
+        "--coordinator",
+        metavar="HOST:PORT",
+        help="coordinator address (env JAX_COORDINATOR_ADDRESS)",
+    )
+    group.add_argument(
+        "--num-processes", type=int, help="number of processes (env JAX_NUM_PROCESSES)"
+    )
+    group.add_argument(
+        "--process-id", type=int, help="this process's id (env JAX_PROCESS_ID)"
+    )
+    group.add_argument(
+        "--distributed",
+        action="store_true",
+        help="initialise with JAX's cluster auto-detection",
+    )
     return parser
 
 
@@ -68,48 +92,71 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
 
 def run(args) -> int:
     start = time.perf_counter()
-    config = load(args.config, tuple(args.set))
+    overrides = tuple(args.set) + ((f"devices={args.devices}",) if args.devices else ())
+    config = load(args.config, overrides)
     resolved = to_mapping(config)
 
+    # Before anything starts JAX's backend: the XLA flags (import r3jax), the
+    # distributed runtime and the number of CPU devices are all read then.
+    import r3jax  # noqa: F401
+    from r3jax.runner import experiments, parallel, plots, summary
+
+    num_processes = parallel.initialize_distributed(
+        args.coordinator, args.num_processes, args.process_id, args.distributed
+    )
+    parallel.request_devices(config.devices, num_processes)
+    writer = parallel.is_writer()
+
     def report(message):
-        if not args.quiet:
+        if writer and not args.quiet:
             print(f"[{time.perf_counter() - start:6.1f} s] {message}", flush=True)
 
-    # Importing JAX and building the task can still reject the config (task
-    # parameters), so both happen before the run directory is touched.
-    import r3jax  # noqa: F401  (sets the XLA CPU flags before JAX starts)
-    from r3jax.runner import experiments, plots, summary
-
+    # Building the task and the mesh can still reject the config, so both
+    # happen before the run directory is touched.
     task, task_params = experiments.make_task(config, args.config)
+    try:
+        mesh = parallel.trial_mesh(config.devices)
+    except ValueError as error:
+        raise ConfigError(args.config, "devices", str(error)) from None
     cache = enable_compilation_cache(args.cache_dir)
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
-    directory = RunDirectory(out, resolved, force=args.force)
+    directory = RunDirectory(out, resolved, force=args.force) if writer else None
+    processes = parallel.process_count()
     report(
-        f"{config.experiment}: run directory {out}"
+        f"{config.experiment}: run directory {out}, {mesh.devices.size} device(s) "
+        f"in {processes} process(es)"
         + (f", compilation cache {cache}" if cache else "")
     )
 
+    names = [experiments.cell_name(m) for m in config.episodes]
+    done = parallel.agree([writer and directory.has_cell(name) for name in names])
     cells, timings = {}, {}
-    for m in config.episodes:
-        name = experiments.cell_name(m)
-        if directory.has_cell(name):
-            arrays, compile_s, run_s = directory.load_cell(name)
+    for m, name, finished in zip(config.episodes, names, done, strict=True):
+        if finished:
+            arrays, compile_s, run_s = (
+                directory.load_cell(name) if writer else ({}, 0, 0)
+            )
             report(f"{config.experiment} {name}: already done, skipped")
         else:
-            result = experiments.run_cell(config, task, task_params, m, report)
+            result = experiments.run_cell(config, task, task_params, m, report, mesh)
             arrays, compile_s, run_s = result
-            directory.save_cell(name, arrays, compile_s, run_s)
+            if writer:
+                directory.save_cell(name, arrays, compile_s, run_s)
             report(
                 f"{config.experiment} {name}: done (compile {compile_s:.1f} s, "
                 f"run {run_s:.1f} s)"
             )
         cells[name] = arrays
         timings[name] = {"compile_seconds": compile_s, "run_seconds": run_s}
+    if not writer:
+        return 0
 
     result = summary.summarise(config, cells)
     result["trials"] = config.trials
     result["timing"] = {
         "cells": timings,
+        "devices": int(mesh.devices.size),
+        "processes": processes,
         "process_seconds": time.perf_counter() - start,
     }
     pngs = directory.finish(

@@ -51,6 +51,7 @@ from r3jax.runner.config import (
     OneStepConfig,
     scenario_nu,
 )
+from r3jax.runner.parallel import padded_trial_keys, place, to_host
 
 Report = Callable[[str], None]
 
@@ -130,11 +131,11 @@ def make_one_step_trial(config: OneStepConfig, task, episodes: int):
     )
 
     def trial(key, task_params):
-        key_beta, key_data, key_folds, key_eval = jax.random.split(key, 4)
+        key_beta, key_dataset, key_folds, key_eval = jax.random.split(key, 4)
         beta = jax.random.uniform(key_beta, target.k.shape, maxval=config.perturbation)
         behaviour = target._replace(k=target.k - beta)
         data = record_dataset(
-            key_data,
+            key_dataset,
             task,
             task_params,
             behaviour,
@@ -195,13 +196,14 @@ def make_one_step_trial(config: OneStepConfig, task, episodes: int):
     return trial
 
 
-def run_one_step_cell(config, task, task_params, episodes, report) -> CellResult:
+def run_one_step_cell(config, task, task_params, episodes, report, mesh):
     trial = make_one_step_trial(config, task, episodes)
-    keys = trial_keys(config, episodes)
     program = jax.vmap(trial, (0, None))
     label = f"{config.experiment} {cell_name(episodes)} ({config.trials} trials)"
-    out, _, compile_s, run_s = _timed_call(program, (keys, task_params), report, label)
-    return CellResult({k: np.asarray(v) for k, v in out.items()}, compile_s, run_s)
+    args = (sharded_trial_keys(config, episodes, mesh), place(task_params, mesh, None))
+    out, _, compile_s, run_s = _timed_call(with_key_data(program), args, report, label)
+    arrays = {k: v[: config.trials] for k, v in to_host(out).items()}
+    return CellResult(arrays, compile_s, run_s)
 
 
 # --------------------------------------------------------------------------
@@ -230,7 +232,7 @@ def scenario_hyperparams(config: IteratedConfig, task, task_params) -> Hyperpara
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *stacked)
 
 
-def run_iterated_cell(config, task, task_params, episodes, report) -> CellResult:
+def run_iterated_cell(config, task, task_params, episodes, report, mesh):
     r3_config = R3Config(
         task=task,
         iterations=config.iterations,
@@ -242,32 +244,33 @@ def run_iterated_cell(config, task, task_params, episodes, report) -> CellResult
         nu_grid_size=len(config.nu_grid),
     )
     r3 = make_r3(r3_config)
-    hp = scenario_hyperparams(config, task, task_params)
-    keys = trial_keys(config, episodes)
-    over_trials_and_scenarios = lambda f, axes: jax.vmap(  # noqa: E731
-        jax.vmap(f, axes), (None, 0) + (None,) * (len(axes) - 2)
-    )
+    hp = place(scenario_hyperparams(config, task, task_params), mesh, None)
+    keys = sharded_trial_keys(config, episodes, mesh)
+
+    def batched(f, scenario_axes):
+        """``f`` over trials (inner; hp shared) and scenarios (outer)."""
+        return jax.vmap(jax.vmap(f, (0, None)), scenario_axes)
+
     label = (
         f"{config.experiment} {cell_name(episodes)} ({len(config.scenarios)} "
         f"scenarios x {config.trials} trials x {config.iterations} iterations)"
     )
     chunk = config.chunk or config.iterations
     if chunk >= config.iterations:
-        program = over_trials_and_scenarios(r3.train, (0, None))
+        # Every scenario of a trial gets the same key (common random numbers).
+        program = with_key_data(batched(r3.train, (None, 0)))
         (_, metrics), _, compile_s, run_s = _timed_call(
             program, (keys, hp), report, label
         )
     else:
-        init = jax.jit(over_trials_and_scenarios(r3.init, (0, None)))
+        init = jax.jit(with_key_data(batched(r3.init, (None, 0))))
         state = init(keys, hp)
         compile_s = run_s = 0.0
         chunks, done, compiled = [], 0, {}
         while done < config.iterations:
             size = min(chunk, config.iterations - done)
             if size not in compiled:
-                program = over_trials_and_scenarios(
-                    lambda s, h, n=size: r3.run(s, h, n), (0, None)
-                )
+                program = batched(lambda s, h, n=size: r3.run(s, h, n), (0, 0))
                 (state, part), compiled[size], c_s, r_s = _timed_call(
                     program, (state, hp), report, label
                 )
@@ -281,18 +284,38 @@ def run_iterated_cell(config, task, task_params, episodes, report) -> CellResult
             chunks.append(part)
             report(f"{label}: iteration {done}/{config.iterations} ({run_s:.1f} s)")
         metrics = jax.tree.map(lambda *parts: jnp.concatenate(parts, axis=2), *chunks)
-    arrays = {name: np.asarray(value) for name, value in metrics._asdict().items()}
+    # Leaves are [S, T_padded, L, ...]: drop the padding trials.
+    arrays = {
+        name: value[:, : config.trials]
+        for name, value in to_host(metrics._asdict()).items()
+    }
     return CellResult(arrays, compile_s, run_s)
 
 
 def trial_keys(config: BaseConfig, episodes: int) -> jax.Array:
     """``[T]`` keys of a cell: independent of the other cells and of scenarios."""
-    cell_key = jax.random.fold_in(jax.random.key(config.seed), episodes)
-    return jax.random.split(cell_key, config.trials)
+    return jax.random.split(_cell_key(config, episodes), config.trials)
 
 
-def run_cell(config, task, task_params, episodes, report) -> CellResult:
-    runner = (
-        run_iterated_cell if isinstance(config, IteratedConfig) else run_one_step_cell
-    )
-    return runner(config, task, task_params, episodes, report)
+def _cell_key(config: BaseConfig, episodes: int) -> jax.Array:
+    return jax.random.fold_in(jax.random.key(config.seed), episodes)
+
+
+def sharded_trial_keys(config: BaseConfig, episodes: int, mesh) -> jax.Array:
+    """The cell's trial keys as raw key data ``[T_padded, ...]``, sharded over
+    the mesh (padding trials draw from a key no real trial uses)."""
+    pad_key = jax.random.fold_in(_cell_key(config, episodes), 2**31 - 1)
+    keys = padded_trial_keys(trial_keys(config, episodes), mesh, pad_key)
+    return place(jax.random.key_data(keys), mesh, 0)
+
+
+def with_key_data(program):
+    """``program(keys, *rest)`` as a function of raw key data (shardable)."""
+    return lambda key_data, *rest: program(jax.random.wrap_key_data(key_data), *rest)
+
+
+def run_cell(config, task, task_params, episodes, report, mesh) -> CellResult:
+    """Run one cell (one ``M``) on ``mesh``: all trials, one compiled program."""
+    iterated = isinstance(config, IteratedConfig)
+    runner = run_iterated_cell if iterated else run_one_step_cell
+    return runner(config, task, task_params, episodes, report, mesh)

@@ -255,3 +255,14 @@ def test_smoke_config_through_the_console_command(tmp_path, cache_dir):
     summary = json.loads((tmp_path / "smoke" / "summary.json").read_text())
     assert summary["experiment"] == "fig6"
     assert (tmp_path / "smoke" / "fig6_M5.png").read_bytes().startswith(PNG_MAGIC)
+
+
+def test_chunked_run_matches_the_whole_run(fig6_run, run, tmp_path):
+    config, out = fig6_run
+    status, stdout, _ = run(
+        config, tmp_path / "chunked", "--set", "chunk=1", "--set", "episodes=[5]"
+    )
+    assert status == 0 and "iteration 1/2" in stdout and "iteration 2/2" in stdout
+    whole, chunked = _arrays(out), _arrays(tmp_path / "chunked")
+    for key, value in chunked.items():
+        np.testing.assert_allclose(value, whole[key], rtol=1e-5, atol=1e-6, err_msg=key)

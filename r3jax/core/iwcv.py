@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from r3jax.core.aiw import SIGMA_FLOOR, fit_from_stats
+from r3jax.core.aiw import SIGMA_FLOOR, log_em_weights, solve_weighted_stats
 from r3jax.core.stats import EpisodeStats, episode_stats, trajectory_log_likelihood
 
 NORMALIZERS = ("stable", "ordinary", "pooled")
@@ -97,15 +97,61 @@ def _self_normalised(log_w, returns, use):
     return jnp.where(total > 0, mean, 0.0)
 
 
-def _importance_weighted_mean(log_w, returns, use):
-    """``(1 / n) sum R w`` over ``use``, in log space (signed log-sum-exp)."""
-    count = jnp.sum(use)
-    log_terms = jnp.where(use & (returns != 0), log_w, -jnp.inf)
-    log_abs, sign = jax.nn.logsumexp(
-        log_terms, b=jnp.where(use, returns, 0.0), return_sign=True
-    )
-    value = sign * jnp.exp(log_abs - jnp.log(jnp.maximum(count, 1)))
-    return jnp.where(count > 0, value, 0.0)
+def _fold_maxima(log_v, in_fold):
+    """Per-fold maxima ``[K]`` of ``log_v: [E]``, and each episode's own: ``[E]``.
+
+    Empty folds (and ``-inf`` entries) give 0, a harmless shift.
+    """
+    top = jnp.max(jnp.where(in_fold, log_v[:, None], -jnp.inf), axis=0)
+    top = jnp.where(jnp.isfinite(top), top, 0.0)
+    return top, in_fold @ top
+
+
+def _held_out_fits(stats, log_c, in_fold, sigma_floor):
+    """AIW fits without each fold: ``k [K, b]``, ``sigma [K]``.
+
+    Each fold's weighted statistics are summed once, normalised by the fold's
+    own largest weight; the training sums without fold ``k`` then combine the
+    other folds' sums rescaled to their common maximum. That is exact (Eq. (7)
+    is scale-free) and never under-flows a whole training set, and it costs
+    ``O(E b^2)`` per ``nu`` instead of ``O(K E b^2)``.
+    """
+    fold_top = jnp.max(jnp.where(in_fold, log_c[:, None], -jnp.inf), axis=0)  # [K]
+    safe_top = jnp.where(jnp.isfinite(fold_top), fold_top, 0.0)
+    c = jnp.where(in_fold, jnp.exp(log_c[:, None] - safe_top), 0.0)  # [E, K]
+    fold_sums = jax.tree.map(lambda x: jnp.tensordot(c.T, x, axes=1), stats)
+    num_folds = fold_top.shape[0]
+    others = ~jnp.eye(num_folds, dtype=bool) & jnp.isfinite(fold_top)[None, :]
+    train_top = jnp.max(jnp.where(others, fold_top[None, :], -jnp.inf), axis=1)
+    train_top = jnp.where(jnp.isfinite(train_top), train_top, 0.0)
+    scale = jnp.where(others, jnp.exp(safe_top[None, :] - train_top[:, None]), 0.0)
+    train_sums = jax.tree.map(lambda x: jnp.tensordot(scale, x, axes=1), fold_sums)
+    return jax.vmap(solve_weighted_stats, (0, None))(train_sums, sigma_floor)
+
+
+def _score(log_w, returns, in_fold, mask, normalizer):
+    """The IWCV score of one ``nu`` from validation log-weights ``log_w: [E]``."""
+    if normalizer == "pooled":
+        return _self_normalised(log_w, returns, mask)
+    fold_top, own_top = _fold_maxima(jnp.where(mask, log_w, -jnp.inf), in_fold)
+    w = jnp.where(mask, jnp.exp(log_w - own_top), 0.0)  # [E], scaled per fold
+    weighted = (w * returns) @ in_fold  # [K]  sum_{d in k} R w / exp(top_k)
+    count = jnp.sum(in_fold, axis=0)  # [K]
+    if normalizer == "stable":
+        total = w @ in_fold
+        per_fold = weighted / jnp.where(total > 0, total, 1.0)
+        used = total > 0
+    else:  # ordinary: (1 / n_k) sum R w, by its log magnitude to defer overflow
+        log_magnitude = (
+            jnp.log(jnp.abs(weighted)) + fold_top - jnp.log(jnp.maximum(count, 1))
+        )
+        per_fold = jnp.where(weighted != 0, jnp.sign(weighted), 0.0) * jnp.exp(
+            jnp.where(weighted != 0, log_magnitude, 0.0)
+        )
+        used = count > 0
+    used_count = jnp.sum(used)
+    mean = jnp.sum(jnp.where(used, per_fold, 0.0)) / jnp.maximum(used_count, 1)
+    return jnp.where(used_count > 0, mean, 0.0)
 
 
 @partial(jax.jit, static_argnames=("num_folds", "normalizer"))
@@ -127,31 +173,24 @@ def iwcv_scores_from_stats(
         raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {normalizer!r}")
     if mask is None:
         mask = jnp.ones(returns_fit.shape, bool)
-    folds = jnp.arange(num_folds)
-    validation = mask[None, :] & (fold_ids[None, :] == folds[:, None])  # [K, E]
+    in_fold = mask[:, None] & (fold_ids[:, None] == jnp.arange(num_folds))  # [E, K]
+    dtype = stats.sq.dtype
 
-    def fit(nu, held_out):
-        return fit_from_stats(
-            stats, returns_fit, log_w_current, nu, held_out, sigma_floor
+    def score(nu):
+        log_c = jnp.where(
+            mask, log_em_weights(returns_fit, log_w_current, nu), -jnp.inf
+        )
+        k, sigma = _held_out_fits(stats, log_c, in_fold, sigma_floor)
+        # Every episode is validated by the fit that did not see it; masked-out
+        # episodes get sigma = 1 only to keep their (unused) terms finite.
+        own = in_fold.astype(dtype)
+        own_sigma = jnp.where(mask, own @ sigma, 1.0)
+        log_lik = trajectory_log_likelihood(stats, own @ k, own_sigma)
+        return _score(
+            log_lik - log_p_behaviour, returns_eval, in_fold, mask, normalizer
         )
 
-    k, sigma = jax.vmap(jax.vmap(fit, (None, 0)), (0, None))(
-        nu_grid, mask[None, :] & ~validation
-    )  # [G, K, b], [G, K]
-    log_lik = jax.vmap(jax.vmap(trajectory_log_likelihood, (None, 0, 0)), (None, 0, 0))(
-        stats, k, sigma
-    )  # [G, K, E]
-    log_w = log_lik - log_p_behaviour
-
-    if normalizer == "pooled":
-        # Each episode is validated by the fit of its own fold.
-        own_fold = jnp.sum(jnp.where(validation, log_w, 0.0), axis=1)  # [G, E]
-        return jax.vmap(_self_normalised, (0, None, None))(own_fold, returns_eval, mask)
-    per_fold = {"stable": _self_normalised, "ordinary": _importance_weighted_mean}
-    fold_score = jax.vmap(
-        jax.vmap(per_fold[normalizer], (0, None, 0)), (0, None, None)
-    )(log_w, returns_eval, validation)  # [G, K]
-    return jnp.mean(fold_score, axis=1)
+    return jax.vmap(score)(nu_grid)
 
 
 def iwcv_scores(

@@ -53,16 +53,22 @@ def episode_stats(phi: jax.Array, actions: jax.Array) -> EpisodeStats:
 def residual_sums(stats: EpisodeStats, k: jax.Array) -> jax.Array:
     """``rss_d(k) = sum_n (a_n - k^T phi_n)^2`` for every episode: ``[E]``.
 
-    Clamped at zero, since rounding can push the quadratic slightly below it.
+    ``k`` is one gain vector ``[b]`` for all episodes, or one per episode
+    ``[E, b]``. Clamped at zero, since rounding can push the quadratic
+    slightly below it.
     """
-    rss = stats.sq - 2.0 * stats.cross @ k + jnp.einsum("b,ebc,c->e", k, stats.gram, k)
-    return jnp.maximum(rss, 0.0)
+    linear = jnp.sum(stats.cross * k, axis=-1)
+    quadratic = jnp.sum(k[..., :, None] * stats.gram * k[..., None, :], axis=(-2, -1))
+    return jnp.maximum(stats.sq - 2.0 * linear + quadratic, 0.0)
 
 
 def trajectory_log_likelihood(
     stats: EpisodeStats, k: jax.Array, sigma: jax.Array
 ) -> jax.Array:
     """``log prod_n pi(a_n | s_n; k, sigma)`` for every episode: ``[E]``.
+
+    ``k: [b]`` and ``sigma: []`` for one policy, or ``k: [E, b]`` and
+    ``sigma: [E]`` for a policy per episode.
 
     This is the policy's part of ``log P(d; theta)`` in Eq. (1); the initial-
     state and transition densities cancel in every ratio R^3 takes.

@@ -109,3 +109,17 @@ def test_effective_sample_size():
     mask = jnp.array([True, True, False])
     assert effective_sample_size(jnp.zeros(3), mask) == pytest.approx(2.0)
     assert effective_sample_size(jnp.zeros(3), jnp.zeros(3, bool)) == 0.0
+
+
+@pytest.mark.parametrize("size", [1, 2, 3, 5, 8, 9])
+def test_solve_spd_matches_numpy(x64, size):
+    from r3jax.core.aiw import solve_spd
+
+    rng = np.random.default_rng(size)
+    basis = rng.normal(size=(4, size, size + 2))
+    matrices = basis @ basis.transpose(0, 2, 1) + 1e-3 * np.eye(size)
+    rhs = rng.normal(size=(4, size))
+    got = jax.vmap(solve_spd)(matrices, rhs)
+    np.testing.assert_allclose(
+        got, np.linalg.solve(matrices, rhs[..., None])[..., 0], rtol=1e-9, atol=1e-10
+    )

@@ -102,9 +102,11 @@ def _fold_maxima(log_v, in_fold):
 
     Empty folds (and ``-inf`` entries) give 0, a harmless shift.
     """
-    top = jnp.max(jnp.where(in_fold, log_v[:, None], -jnp.inf), axis=0)
+    # Reduce along the minor (episode) axis of a [K, E] layout: much faster
+    # on the CPU than along the major axis of [E, K].
+    top = jnp.max(jnp.where(in_fold.T, log_v[None, :], -jnp.inf), axis=1)
     top = jnp.where(jnp.isfinite(top), top, 0.0)
-    return top, in_fold @ top
+    return top, in_fold.astype(top.dtype) @ top
 
 
 def _held_out_fits(stats, log_c, in_fold, sigma_floor):
@@ -116,15 +118,16 @@ def _held_out_fits(stats, log_c, in_fold, sigma_floor):
     is scale-free) and never under-flows a whole training set, and it costs
     ``O(E b^2)`` per ``nu`` instead of ``O(K E b^2)``.
     """
-    fold_top = jnp.max(jnp.where(in_fold, log_c[:, None], -jnp.inf), axis=0)  # [K]
-    safe_top = jnp.where(jnp.isfinite(fold_top), fold_top, 0.0)
-    c = jnp.where(in_fold, jnp.exp(log_c[:, None] - safe_top), 0.0)  # [E, K]
-    fold_sums = jax.tree.map(lambda x: jnp.tensordot(c.T, x, axes=1), stats)
+    fold_top, own_top = _fold_maxima(log_c, in_fold)  # [K], [E]
+    c = jnp.exp(log_c - own_top)  # [E]; 0 where log_c = -inf (masked out)
+    weights = in_fold.T * c[None, :]  # [K, E]
+    fold_sums = jax.tree.map(lambda x: jnp.tensordot(weights, x, axes=1), stats)
+    nonempty = jnp.any(in_fold & jnp.isfinite(log_c)[:, None], axis=0)  # [K]
     num_folds = fold_top.shape[0]
-    others = ~jnp.eye(num_folds, dtype=bool) & jnp.isfinite(fold_top)[None, :]
+    others = ~jnp.eye(num_folds, dtype=bool) & nonempty[None, :]
     train_top = jnp.max(jnp.where(others, fold_top[None, :], -jnp.inf), axis=1)
     train_top = jnp.where(jnp.isfinite(train_top), train_top, 0.0)
-    scale = jnp.where(others, jnp.exp(safe_top[None, :] - train_top[:, None]), 0.0)
+    scale = jnp.where(others, jnp.exp(fold_top[None, :] - train_top[:, None]), 0.0)
     train_sums = jax.tree.map(lambda x: jnp.tensordot(scale, x, axes=1), fold_sums)
     return jax.vmap(solve_weighted_stats, (0, None))(train_sums, sigma_floor)
 

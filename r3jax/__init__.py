@@ -6,7 +6,8 @@ Search", ECML PKDD 2009. The public API:
 * estimators (Secs. 2-3): :func:`aiw_fit` (Eq. (7)), :func:`stratified_folds`
   and :func:`iwcv_scores` (Sec. 3.2), :func:`expected_return` (Monte Carlo J
   under common random numbers), :class:`GaussianPolicy` (Eq. (4));
-* tasks: :class:`Plate` (Sec. 3.3) and ``Wam`` (Sec. 4, in ``r3jax.tasks``);
+* tasks: :class:`Plate` (Sec. 3.3) and :class:`Wam` (Sec. 4; imported on first
+  use, since it loads MuJoCo and MJX);
 * the learning loop: :class:`R3Config`, :func:`hyperparams`, :func:`make_r3`
   and :func:`make_train`.
 """
@@ -31,8 +32,17 @@ __all__ = [
     "expected_return",
     "GaussianPolicy",
     "Plate",
+    "Wam",
     "R3Config",
     "hyperparams",
     "make_r3",
     "make_train",
 ]
+
+
+def __getattr__(name):
+    if name == "Wam":
+        from r3jax.tasks.wam import Wam
+
+        return Wam
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

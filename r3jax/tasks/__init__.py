@@ -10,4 +10,13 @@ returns carries a leading subsystem axis: ``obs: [A, d]``, ``reward: [A]``,
 from r3jax.tasks.base import Task
 from r3jax.tasks.plate import Plate, PlateParams
 
-__all__ = ["Task", "Plate", "PlateParams"]
+__all__ = ["Task", "Plate", "PlateParams", "Wam", "WamParams"]
+
+
+def __getattr__(name):
+    # The arm task imports MuJoCo and MJX; load it only when asked for.
+    if name in ("Wam", "WamParams"):
+        from r3jax.tasks import wam
+
+        return getattr(wam, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

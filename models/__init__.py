@@ -1,0 +1,1 @@
+"""MJCF models shipped with r3jax (read with importlib.resources)."""

@@ -1,0 +1,486 @@
+"""Ball balancing on a tray held by a simulated Barrett WAM (Sec. 4).
+
+The model
+---------
+``models/wam_tray.xml`` (read through ``importlib.resources`` as package
+``r3jax.models``): the 7-DoF WAM from Barrett's published DH and inertia table,
+hanging upside down from the ceiling, with a circular tray on its tool plate and
+a free ball on the tray. Two joints move; the others are welded at fixed angles
+(J1 = J2 = J3 = 0, J6 = 1.57, J7 = 0), which puts the upper arm straight down,
+the forearm horizontal at ``alpha_pitch = 0`` and the tray facing up. The XML's
+header documents the geometry; the choices in short:
+
+* **Joints.** Pitch is the elbow J4 with ``q4 = alpha_pitch + pi/2`` (the
+  paper's footnote: "the angle of elbow alpha_pitch is offset by pi/2"); roll is
+  the wrist joint J5, ``q5 = alpha_roll``. J5 turns about the forearm, which is
+  horizontal; J7 would turn about the tray's normal (J6 must be near pi/2 for
+  the tray to face up) and so could only spin the tray in its own plane.
+* **PD loop.** ``<position kp="20" kv="1">``: ``tau = 20 (a - q) - qdot``,
+  the stable reading of the paper's PD law, saturated at the published torque
+  limits (15 Nm elbow, 5 Nm wrist), with gravity compensation on the arm (not
+  the ball). No armature or joint damping (not published). The effective
+  inertias at the start pose are 0.170 kg m^2 (elbow) and 0.0086 kg m^2
+  (wrist), so the elbow loop is underdamped and the wrist loop overdamped; see
+  "Measured" below.
+* **Tray.** Rim radius ``R = 0.15`` m (not stated in the paper; the initial
+  ball lies 0.064-0.106 m from the centre), 10 mm thick, 0.5 kg. Its collision
+  geom is a thin box of half-size ``R``: its inscribed circle is the rim.
+* **Ball.** Radius 25 mm, 0.1 kg, sliding friction 1 (rolls without slipping
+  below 74 deg of tilt), condim 3 (no rolling or torsional friction): the one
+  explicit contact pair of the model.
+* **Integration.** 2 ms steps (the paper's PD cycle), ``implicitfast`` (the
+  PD's velocity gain integrated implicitly), Newton solver with
+  ``iterations=2, ls_iterations=4``. One policy step (10 ms) is 5 physics
+  steps inside ``lax.scan``.
+
+State, action and reward (per subsystem ``* in (roll, pitch)``, index 0 roll,
+1 pitch)
+-----------------------------------------------------------------------------
+The tray frame (site ``tray_centre``, the tray's centre) has ``x`` along the
+forearm, ``y`` along the elbow axis and ``z`` normal to the tray; the pitch
+subsystem sees the ball along ``x``, the roll subsystem along ``y``::
+
+    s_* = (x_*, xdot_*, alpha_*)      obs: [2, 3]
+    x_*     ball centre minus tray centre, in the tray frame       [m]
+    xdot_*  d x_* / dt, the ball's velocity relative to the tray   [m/s]
+    alpha_* q5 (roll) or q4 - pi/2 (pitch)                         [rad]
+
+Positive ``alpha_*`` tilts the tray so that gravity accelerates the ball
+towards ``-x_*``, the toy plate's sign (Sec. 3.3): positive gains on ``x_*``
+and ``xdot_*`` are restoring. The action ``a_*`` is the PD target in the same
+coordinates (``q4 = a_pitch + pi/2``), clipped to the joint range when applied;
+the reward (Sec. 4) charges the clipped target::
+
+    R_*(s, a, s') = -(x'_*)^2 - (xdot'_*)^2 - a_*^2       reward: [2]
+
+(``state_cost`` and ``action_cost`` in the params weight the terms; the paper's
+weights are ones). Both subsystems act in the same episode.
+
+The initial state follows the paper: ``x_* = kappa_*`` with ``kappa_* ~
+U[0.045, 0.075]`` independently per axis, ``alpha_* = 0.15`` for both joints,
+everything at rest, the ball on the tray's top face at its equilibrium
+penetration (``REST_PENETRATION``). The tray then slopes by 0.149 rad along
+``x`` and 0.148 rad along ``y``, and the ball starts rolling.
+
+Off the tray
+------------
+The ball is *off the tray* once its in-plane distance from the centre exceeds
+``rim_radius`` or its centre drops below the tray's mid-plane (both tested on
+the state after each policy step; a NaN state also counts as off). Off is
+absorbing: ``on_tray`` latches to False, ``obs`` stays frozen at the last
+on-tray value, and each remaining step pays ``off_tray_reward`` (default -1,
+in each subsystem) instead of the quadratic reward. -1 is more than the
+quadratic cost of any state a ball leaving the rim at up to 0.97 m/s with
+``|a| <= 0.2`` can have (0.0225 + 0.94 + 0.04), so leaving early never pays.
+The physics keeps running (the ball falls freely; no geom but the tray
+collides), so shapes stay static under ``jit`` and ``vmap``.
+
+Measured
+--------
+On this project's 2-core CPU machine (float32 MJX 3.17, float64 MuJoCo 4.0.1).
+"test X" is ``pytest tests/tasks/test_wam.py -k X``; "bench" is
+``python benchmarks/arm_rollout.py``, "sweep" is the same with
+``--sweep --steps 200``. Other jobs shared the machine at times, so the
+throughputs carry some 10-20 % of noise.
+
+* **MJX = native MuJoCo.** Same initial state, same 100 actions: the ball
+  positions differ by at most 0.76 um (test native; it asserts < 1 mm).
+  Against a *converged* native solve (100 Newton iterations, tolerance 1e-12)
+  the 2-iteration solver drifts by 27-180 um over 100 steps (bench, sweep).
+* **PD step of 0.1 rad** without payload (test pd): elbow 10-90 % rise
+  0.12 s, overshoot 41 %, within 5 % after 0.98 s; wrist rise 0.088 s,
+  overshoot 0.3 %, within 5 % after 0.12 s; steady-state error < 5e-4 rad.
+  With the ball on the tray its weight bends the elbow a little under
+  ``kp = 20``; a P feedback on ``x_pitch`` therefore settles the ball some
+  centimetres off-centre, where the tray is level.
+* **Physics sanity** (tests open_loop, stabilising): holding the initial
+  tilt, the ball leaves the tray after 57-58 steps (0.6 s);
+  ``STABILISING_GAINS`` (with or without ``sigma = 0.05`` exploration
+  noise) keep it on for all 400 steps, at most 0.086 m from the centre.
+* **Solver settings** (sweep, batch 150; steps/s relative to the MJCF's;
+  ball gap to the converged native solve over 100 steps)::
+
+      MJCF (implicitfast, Newton, 2 it, 4 ls)   1.00   2.7e-05 m
+      tolerance 1e-6 (MuJoCo's is 1e-8)         0.99   2.7e-05 m
+      iterations 1                              1.33   1.8e-03 m
+      iterations 1, ls_iterations 8             1.24   1.8e-03 m
+      ls_iterations 2                           1.04   2.7e-05 m
+      Euler integrator                          1.00   2.1e-04 m
+      elliptic friction cone                    0.65   6.1e-07 m
+      CG solver, 4 iterations                   1.09   6.5e-04 m
+
+  One Newton iteration is a third faster but drifts by 1.8 mm; implicitfast
+  costs nothing over Euler and is eight times closer to the converged solve.
+* **Throughput** (bench; physics steps per second, closed loop, 400 policy
+  steps per episode; native = ``mujoco.rollout`` on 2 threads; machine
+  quiet)::
+
+      batch          1        16        64       150
+      MJX       27,206    80,531   140,167   144,104
+      native    32,297   161,227   275,222   318,611
+      ratio       0.84      0.50      0.51      0.45
+
+  Sharding the batch over two CPU devices did not help (143k at batch 150).
+  Compiling one MJX episode program takes 6-9 s.
+"""
+
+from importlib import resources
+from pathlib import Path
+from typing import NamedTuple
+
+from r3jax._xla import ensure_cpu_flags
+
+ensure_cpu_flags()
+
+import jax  # noqa: E402  (the XLA flag must be set before JAX's backend starts)
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+ROLL, PITCH = 0, 1  # subsystem indices
+PHYSICS_STEPS_PER_ACTION = 5  # 10 ms control cycle / 2 ms PD cycle
+PITCH_OFFSET = np.pi / 2  # q4 = alpha_pitch + pi/2
+MODEL_FILE = "wam_tray.xml"
+# The ball's equilibrium penetration into the tray under MuJoCo's default soft
+# contact (solref 0.02 s, solimp 0.9-0.95): contact.dist settles at -0.374 mm.
+# Starting there, instead of just touching, keeps float32 MJX from seeing a gap
+# of rounding size and dropping the ball for its first step.
+REST_PENETRATION = 3.7e-4  # [m]
+# A hand-tuned linear feedback a_* = k_* . s_* (rows roll, pitch; columns x,
+# xdot, alpha) that keeps the ball on the tray for the paper's 4 s episodes.
+# The pitch loop tolerates little xdot gain: the elbow's PD loop is underdamped.
+STABILISING_GAINS = ((0.6, 0.4, 0.0), (1.0, 0.2, 0.0))
+
+
+def model_path() -> Path:
+    """Path of ``wam_tray.xml``: the installed ``r3jax.models``, else the repo."""
+    try:
+        path = resources.files("r3jax.models") / MODEL_FILE
+        if path.is_file():
+            return Path(str(path))
+    except ModuleNotFoundError:
+        pass
+    return Path(__file__).resolve().parents[2] / "models" / MODEL_FILE
+
+
+def load_model() -> mujoco.MjModel:
+    """The compiled native model, exactly as the task simulates it."""
+    return mujoco.MjModel.from_xml_path(str(model_path()))
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(quat, dtype=np.float64))
+    return mat.reshape(3, 3)
+
+
+class TrayKinematics:
+    """Closed-form pose and velocity of the tray and the ball from ``qpos, qvel``.
+
+    After ``mj_step`` the derived fields of the data (``xpos``, ``cvel``, ...)
+    belong to the state *before* the last integration, 2 ms stale. The tray sits
+    at the end of a chain of two hinges, so its exact pose at the current state
+    is cheap to recompute: with ``Rot(u, q)`` the rotation by ``q`` about the unit
+    axis ``u`` (Rodrigues), MuJoCo's hinge kinematics for a body with rest pose
+    ``(p, R)`` in its parent ``(o', R')`` and joint anchor ``j`` is
+
+        R_body = R' R Rot(u, q),   o_body = o' + R' p + R' R j - R_body j,
+
+    and the tray material point at world position ``p`` moves with
+
+        v_tray(p) = q4dot a4 x (p - c4) + q5dot a5 x (p - c5)
+
+    (``a_i, c_i``: world axis and anchor of joint i). The ball's state in the
+    tray frame ``(o_s, R_s)`` is ``R_s^T (p_ball - o_s)`` and
+    ``R_s^T (v_ball - v_tray(p_ball))``, the time derivative of the former.
+
+    Every method takes an array module ``xp`` (``numpy`` or ``jax.numpy``) so the
+    native MuJoCo baseline and the MJX task observe through the same code.
+    Leading batch axes are allowed: ``qpos: [..., nq]``, ``qvel: [..., nv]``.
+    """
+
+    def __init__(self, model: mujoco.MjModel):
+        elbow, wrist = model.joint("elbow"), model.joint("wrist")
+        ball = model.joint("ball")
+        site = model.site("tray_centre")
+        forearm, hand = int(elbow.bodyid[0]), int(wrist.bodyid[0])
+        # The formulas assume world -> forearm (elbow) -> hand (wrist, tray).
+        if model.body_parentid[forearm] != 0 or model.body_parentid[hand] != forearm:
+            raise ValueError("expected world -> elbow body -> wrist body")
+        if int(site.bodyid[0]) != hand:
+            raise ValueError("the tray_centre site must sit on the wrist body")
+        for joint in (elbow, wrist):
+            if joint.type[0] != mujoco.mjtJoint.mjJNT_HINGE or joint.qpos0[0] != 0:
+                raise ValueError(f"joint {joint.name} must be a hinge with qpos0 = 0")
+        self.qpos_elbow, self.qpos_wrist = int(elbow.qposadr[0]), int(wrist.qposadr[0])
+        self.qvel_elbow, self.qvel_wrist = int(elbow.dofadr[0]), int(wrist.dofadr[0])
+        self.qpos_ball, self.qvel_ball = int(ball.qposadr[0]), int(ball.dofadr[0])
+        self.forearm_pos = model.body_pos[forearm].copy()
+        self.forearm_mat = _quat_to_mat(model.body_quat[forearm])
+        self.hand_pos = model.body_pos[hand].copy()
+        self.hand_mat = _quat_to_mat(model.body_quat[hand])
+        self.elbow_anchor = elbow.pos.copy()
+        self.elbow_axis_skew = _skew(elbow.axis)
+        self.wrist_anchor = wrist.pos.copy()
+        self.wrist_axis = wrist.axis.copy()
+        self.wrist_axis_skew = _skew(wrist.axis)
+        self.site_pos = site.pos.copy()
+        self.site_mat = _quat_to_mat(site.quat)
+        # The forearm's parent is the world, so the elbow's axis and anchor are
+        # fixed in space.
+        self.elbow_axis_world = self.forearm_mat @ elbow.axis
+        self.elbow_anchor_world = self.forearm_pos + self.forearm_mat @ elbow.pos
+
+    @staticmethod
+    def _rotation(xp, axis_skew: np.ndarray, angle):
+        """Rodrigues: ``I + sin(q) K + (1 - cos(q)) K^2``; ``angle: [...]``."""
+        s = xp.sin(angle)[..., None, None]
+        c = (1.0 - xp.cos(angle))[..., None, None]
+        return np.eye(3) + s * axis_skew + c * (axis_skew @ axis_skew)
+
+    def tray_pose(self, xp, q_elbow, q_wrist):
+        """World pose of the tray frame and of the wrist's axis.
+
+        Args:
+            q_elbow, q_wrist: ``[...]`` joint angles [rad].
+
+        Returns:
+            ``(origin [..., 3], mat [..., 3, 3], wrist_axis [..., 3],
+            wrist_anchor [..., 3])``; ``mat``'s columns are the tray's x, y, z.
+        """
+        mv = lambda mat, vec: xp.einsum("...ij,...j->...i", mat, vec)  # noqa: E731
+        forearm_mat = self.forearm_mat @ self._rotation(
+            xp, self.elbow_axis_skew, q_elbow
+        )
+        forearm_pos = self.elbow_anchor_world - mv(forearm_mat, self.elbow_anchor)
+        hand_rest_mat = forearm_mat @ self.hand_mat
+        wrist_anchor = (
+            forearm_pos
+            + mv(forearm_mat, self.hand_pos)
+            + mv(hand_rest_mat, self.wrist_anchor)
+        )
+        hand_mat = hand_rest_mat @ self._rotation(xp, self.wrist_axis_skew, q_wrist)
+        hand_pos = wrist_anchor - mv(hand_mat, self.wrist_anchor)
+        tray_mat = hand_mat @ self.site_mat
+        tray_pos = hand_pos + mv(hand_mat, self.site_pos)
+        wrist_axis = mv(hand_rest_mat, self.wrist_axis)
+        return tray_pos, tray_mat, wrist_axis, wrist_anchor
+
+    def ball_in_tray(self, xp, qpos, qvel):
+        """Ball position and velocity relative to the tray, in the tray frame.
+
+        Args:
+            qpos: ``[..., nq]``; qvel: ``[..., nv]``.
+
+        Returns:
+            ``(position [..., 3], velocity [..., 3])`` [m, m/s], components
+            (x, y, z) of the tray frame (x: pitch axis, y: roll axis, z: normal).
+        """
+        q_elbow, q_wrist = qpos[..., self.qpos_elbow], qpos[..., self.qpos_wrist]
+        tray_pos, tray_mat, wrist_axis, wrist_anchor = self.tray_pose(
+            xp, q_elbow, q_wrist
+        )
+        ball_pos = qpos[..., self.qpos_ball : self.qpos_ball + 3]
+        # A free joint's linear velocity is the body origin's, in world axes.
+        ball_vel = qvel[..., self.qvel_ball : self.qvel_ball + 3]
+        tray_vel = qvel[..., self.qvel_elbow, None] * xp.cross(
+            self.elbow_axis_world, ball_pos - self.elbow_anchor_world
+        ) + qvel[..., self.qvel_wrist, None] * xp.cross(
+            wrist_axis, ball_pos - wrist_anchor
+        )
+        to_tray = lambda vec: xp.einsum("...ji,...j->...i", tray_mat, vec)  # noqa: E731
+        return to_tray(ball_pos - tray_pos), to_tray(ball_vel - tray_vel)
+
+    def observe(self, xp, qpos, qvel):
+        """The paper's subsystem states and the ball's height above the tray.
+
+        Returns:
+            ``obs [..., 2, 3]`` (rows roll, pitch; columns x, xdot, alpha) and
+            ``height [...]``, the ball centre's distance from the tray's
+            mid-plane along its normal [m].
+        """
+        pos, vel = self.ball_in_tray(xp, qpos, qvel)
+        roll = xp.stack([pos[..., 1], vel[..., 1], qpos[..., self.qpos_wrist]], -1)
+        pitch_angle = qpos[..., self.qpos_elbow] - PITCH_OFFSET
+        pitch = xp.stack([pos[..., 0], vel[..., 0], pitch_angle], -1)
+        return xp.stack([roll, pitch], -2), pos[..., 2]
+
+
+class WamParams(NamedTuple):
+    """Task numbers (traced). The physics itself lives in the MJCF."""
+
+    init_low: float | jax.Array = 0.045  # kappa_* ~ U[init_low, init_high] [m]
+    init_high: float | jax.Array = 0.075
+    init_angle: tuple | jax.Array = (0.15, 0.15)  # alpha_* at reset (roll, pitch)
+    rim_radius: float | jax.Array = 0.15  # off the tray beyond this [m]
+    state_cost: tuple | jax.Array = (1.0, 1.0)  # weights of x'^2, xdot'^2
+    action_cost: float | jax.Array = 1.0  # weight of a^2
+    off_tray_reward: float | jax.Array = -1.0  # per subsystem, per step off
+
+
+class WamState(NamedTuple):
+    obs: jax.Array  # [2, 3]: (x, xdot, alpha) of roll (row 0) and pitch (row 1)
+    reward: jax.Array  # [2]: reward of the transition into this state
+    on_tray: jax.Array  # []: bool, False once the ball has left the tray
+    data: mjx.Data  # the full physics state
+
+
+class Wam:
+    """The two-subsystem arm task (``A = 2``: roll, pitch; ``d = 3``).
+
+    Args:
+        **option: overrides of ``mjModel.opt`` fields, e.g. ``iterations=1``,
+            ``tolerance=1e-8`` or ``integrator=mujoco.mjtIntegrator.mjINT_EULER``
+            (for benchmarks; without them the task is the MJCF's, which the tests
+            check). They apply to both ``mj_model`` and the MJX model.
+    """
+
+    num_subsystems = 2
+    obs_dim = 3
+
+    def __init__(self, **option):
+        model = load_model()
+        for name, value in option.items():
+            if not hasattr(model.opt, name):
+                raise TypeError(f"mjOption has no field {name!r}")
+            setattr(model.opt, name, value)
+        kin = TrayKinematics(model)
+        elbow_act, wrist_act = model.actuator("elbow").id, model.actuator("wrist").id
+        # Subsystem order (roll, pitch) -> actuator order of the model.
+        ctrl_order = np.zeros(2, dtype=int)
+        ctrl_order[[wrist_act, elbow_act]] = [ROLL, PITCH]
+        offset = np.array([0.0, PITCH_OFFSET])
+        ctrl_range = model.actuator_ctrlrange[[wrist_act, elbow_act]]
+        ball_geom, tray_geom = model.geom("ball"), model.geom("tray")
+        fields = dict(
+            _key=tuple(sorted((k, float(v)) for k, v in option.items())),
+            mj_model=model,  # the native model the MJX one is built from; read only
+            kinematics=kin,
+            _mx=mjx.put_model(model),
+            ctrl_order=ctrl_order,  # [2]: subsystem index of each actuator
+            joint_offset=offset,  # [2]: joint angle at alpha_* = 0
+            action_low=ctrl_range[:, 0] - offset,  # [2], subsystem coordinates
+            action_high=ctrl_range[:, 1] - offset,
+            # Ball centre above the tray's mid-plane when it rests on the top face.
+            rest_height=float(tray_geom.size[2] + ball_geom.size[0] - REST_PENETRATION),
+        )
+        for name, value in fields.items():
+            object.__setattr__(self, name, value)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("Wam is immutable")
+
+    def __hash__(self):
+        return hash((type(self), self._key))
+
+    def __eq__(self, other):
+        return type(self) is type(other) and self._key == other._key
+
+    def __repr__(self):
+        option = ", ".join(f"{k}={v:g}" for k, v in self._key)
+        return f"Wam({option})"
+
+    @property
+    def mjx_model(self) -> mjx.Model:
+        return self._mx
+
+    def default_params(self) -> WamParams:
+        # Field by field: a tuple default is one array, not a pytree of scalars.
+        return WamParams(*(jnp.asarray(value) for value in WamParams()))
+
+    def joint_targets(self, action: jax.Array, xp=jnp) -> tuple:
+        """Clip ``action: [..., 2]`` (roll, pitch) and map it to ``ctrl``.
+
+        Returns ``(applied, ctrl)``: the clipped action in subsystem coordinates
+        and the actuator targets in joint coordinates, both ``[..., 2]``.
+        ``xp`` is the array module (``numpy`` for a native MuJoCo loop).
+        """
+        applied = xp.clip(action, self.action_low, self.action_high)
+        return applied, (applied + self.joint_offset)[..., self.ctrl_order]
+
+    def reset(self, key: jax.Array, params: WamParams) -> WamState:
+        """Draw ``s_1``: ``s_* = (kappa_*, 0, alpha_init_*)``, everything at rest.
+
+        Args:
+            key: PRNG key for ``kappa: [2]`` (roll, pitch).
+            params: ``WamParams``.
+
+        Returns:
+            ``WamState`` with ``obs: [2, 3]``, ``reward = 0: [2]``,
+            ``on_tray = True`` and the joints held at the initial angles.
+        """
+        kin = self.kinematics
+        init_angle = jnp.asarray(params.init_angle)
+        kappa = jax.random.uniform(
+            key, (2,), init_angle.dtype, params.init_low, params.init_high
+        )
+        applied, ctrl = self.joint_targets(init_angle)
+        q_wrist, q_elbow = applied[ROLL], applied[PITCH] + PITCH_OFFSET
+        data = mjx.make_data(self._mx)
+        tray_pos, tray_mat, _, _ = kin.tray_pose(jnp, q_elbow, q_wrist)
+        # Tray-frame x is the pitch axis, y the roll axis.
+        local = jnp.stack([kappa[PITCH], kappa[ROLL], self.rest_height])
+        ball_pos = tray_pos + tray_mat @ local
+        qpos = (
+            data.qpos.at[kin.qpos_elbow]
+            .set(q_elbow)
+            .at[kin.qpos_wrist]
+            .set(q_wrist)
+            .at[kin.qpos_ball : kin.qpos_ball + 3]
+            .set(ball_pos)
+        )
+        data = data.replace(qpos=qpos, ctrl=ctrl)
+        obs, _ = kin.observe(jnp, data.qpos, data.qvel)
+        return WamState(
+            obs=obs,
+            reward=jnp.zeros((2,), obs.dtype),
+            on_tray=jnp.array(True),
+            data=data,
+        )
+
+    def step(self, state: WamState, action: jax.Array, params: WamParams) -> WamState:
+        """Hold the PD targets for one 10 ms policy step (5 physics steps).
+
+        Args:
+            state: the current ``WamState``.
+            action: ``[2]`` targets ``(a_roll, a_pitch)`` in subsystem
+                coordinates, as sampled; clipped to the joint ranges here.
+            params: ``WamParams``.
+
+        Returns:
+            The next ``WamState``: ``obs: [2, 3]`` and ``reward: [2]`` as in the
+            module docstring (frozen obs and ``off_tray_reward`` once the ball
+            has left the tray).
+        """
+        applied, ctrl = self.joint_targets(action)
+
+        def physics_step(data, _):
+            return mjx.step(self._mx, data), None
+
+        data, _ = jax.lax.scan(
+            physics_step,
+            state.data.replace(ctrl=ctrl),
+            None,
+            length=PHYSICS_STEPS_PER_ACTION,
+        )
+        obs, height = self.kinematics.observe(jnp, data.qpos, data.qvel)
+        radius = jnp.hypot(obs[ROLL, 0], obs[PITCH, 0])
+        # Written so that a NaN state also counts as off the tray.
+        on_tray = state.on_tray & (radius <= params.rim_radius) & (height >= 0.0)
+        state_cost = jnp.asarray(params.state_cost)
+        quadratic = (
+            -(state_cost[0] * obs[:, 0] ** 2 + state_cost[1] * obs[:, 1] ** 2)
+            - params.action_cost * applied**2
+        )
+        reward = jnp.where(on_tray, quadratic, params.off_tray_reward)
+        return WamState(
+            obs=jnp.where(on_tray, obs, state.obs),
+            reward=reward.astype(obs.dtype),
+            on_tray=on_tray,
+            data=data,
+        )

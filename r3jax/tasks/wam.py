@@ -132,11 +132,18 @@ from r3jax._xla import ensure_cpu_flags
 
 ensure_cpu_flags()
 
+import contextlib  # noqa: E402
+import io  # noqa: E402
+
 import jax  # noqa: E402  (the XLA flag must be set before JAX's backend starts)
 import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from mujoco import mjx  # noqa: E402
+
+# mujoco-mjx 3.17 prints "Failed to import warp" to stdout when the optional
+# MuJoCo Warp backend is absent; r3jax never uses it, so keep stdout clean.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx  # noqa: E402
 
 ROLL, PITCH = 0, 1  # subsystem indices
 PHYSICS_STEPS_PER_ACTION = 5  # 10 ms control cycle / 2 ms PD cycle

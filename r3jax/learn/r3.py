@@ -48,7 +48,7 @@ from r3jax.core.policy import GaussianPolicy, linear_features
 from r3jax.core.returns import discounted_returns, transform_returns
 from r3jax.core.stats import episode_stats, trajectory_log_likelihood
 from r3jax.learn.buffer import Buffer, append, empty_buffer
-from r3jax.learn.rollout import collect, expected_return
+from r3jax.learn.rollout import Episodes, collect, rollouts
 from r3jax.tasks.base import Task
 
 
@@ -198,15 +198,26 @@ def record_dataset(
     num_steps: int,
     gamma: jax.Array,
 ) -> Buffer:
-    """Collect a dataset ``D`` of ``M`` episodes with ``policy`` and summarise it.
-
-    Returns a :class:`Buffer` of ``M`` slots (all masked in, ``dataset_id``
-    0): per subsystem, the sufficient statistics, returns ``R(d)``, EM weights
-    ``R'(d)`` and ``log P(d; policy)``.
-    """
+    """Collect a dataset ``D`` of ``M`` episodes with ``policy`` and summarise it
+    (:func:`summarise_dataset`)."""
     episodes = collect(
         key, task, task_params, policy, features, num_episodes, num_steps
     )
+    return summarise_dataset(episodes, policy, features, gamma)
+
+
+def summarise_dataset(
+    episodes: Episodes,
+    policy: GaussianPolicy,
+    features: Callable[[jax.Array], jax.Array],
+    gamma: jax.Array,
+) -> Buffer:
+    """A :class:`Buffer` of the ``M`` recorded ``episodes`` of ``policy``.
+
+    All slots masked in, ``dataset_id`` 0; per subsystem, the sufficient
+    statistics, returns ``R(d)``, EM weights ``R'(d)`` and ``log P(d; policy)``.
+    """
+    num_episodes = episodes.actions.shape[0]
     phi = features(episodes.obs)  # [M, N, A, b]
     stats = jax.vmap(episode_stats, (2, 2), 1)(phi, episodes.actions)
     returns = discounted_returns(episodes.rewards, gamma)  # [M, A]
@@ -276,10 +287,21 @@ def make_r3(config: R3Config) -> R3:
     def update(state: TrainState, hp: Hyperparams) -> tuple[TrainState, Metrics]:
         key, key_collect, key_folds = jax.random.split(state.key, 3)
         policy = state.policy
-        batch = record_dataset(
-            key_collect, task, hp.task_params, policy, features, m, n, hp.gamma
+        # D^L and the Monte Carlo evaluation of theta_L in one batch of
+        # rollouts (one copy of the task's step in the compiled program: the
+        # MJX arm compiles for tens of seconds per copy). The evaluation keys
+        # are the same at every iteration: common random numbers.
+        keys = jnp.concatenate(
+            [
+                jax.random.split(key_collect, m),
+                jax.random.split(state.eval_key, config.eval_episodes),
+            ]
         )
+        episodes = rollouts(keys, task, hp.task_params, policy, features, n)
+        collected = jax.tree.map(lambda x: x[:m], episodes)
+        batch = summarise_dataset(collected, policy, features, hp.gamma)
         batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))
+        evaluated = discounted_returns(episodes.rewards[m:], hp.gamma)  # [E, A]
         buffer = append(state.buffer, batch, state.iteration * m)
 
         fold_ids = stratified_folds(key_folds, buffer.dataset_id, config.folds)
@@ -291,16 +313,7 @@ def make_r3(config: R3Config) -> R3:
         )(buffer, policy.k, policy.sigma, fold_ids, hp, per_sub)
 
         metrics = Metrics(
-            expected_return=expected_return(
-                state.eval_key,
-                task,
-                hp.task_params,
-                policy,
-                features,
-                config.eval_episodes,
-                n,
-                hp.gamma,
-            ),
+            expected_return=jnp.mean(evaluated, axis=0),
             sample_return=jnp.mean(batch.returns, axis=0),
             nu=nu,
             iwcv=scores,
@@ -344,4 +357,5 @@ __all__ = [
     "make_r3",
     "make_train",
     "record_dataset",
+    "summarise_dataset",
 ]

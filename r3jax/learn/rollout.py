@@ -69,6 +69,18 @@ def collect(
 ) -> Episodes:
     """``M`` independent recorded episodes: leaves ``[M, N, A, ...]``."""
     keys = jax.random.split(key, num_episodes)
+    return rollouts(keys, task, params, policy, features, num_steps)
+
+
+def rollouts(
+    keys: jax.Array,
+    task: Task,
+    params: Any,
+    policy: GaussianPolicy,
+    features: Features,
+    num_steps: int,
+) -> Episodes:
+    """One recorded episode per key in ``keys: [E]``: leaves ``[E, N, A, ...]``."""
     return jax.vmap(rollout, (0, None, None, None, None, None))(
         keys, task, params, policy, features, num_steps
     )

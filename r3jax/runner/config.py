@@ -221,6 +221,8 @@ def _validate(config: BaseConfig, source: str) -> None:
             fail("target_sigma", f"must be positive, got {config.target_sigma}")
         if config.perturbation < 0:
             fail("perturbation", f"must be non-negative, got {config.perturbation}")
+    if config.experiment == "fig9" and len(config.episodes) != 1:
+        fail("episodes", "Fig. 9 takes a single M, e.g. [5]")
     if isinstance(config, IteratedConfig):
         if not config.scenarios:
             fail("scenarios", "must name at least one scenario")

@@ -259,7 +259,7 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
     if chunk >= config.iterations:
         # Every scenario of a trial gets the same key (common random numbers).
         program = with_key_data(batched(r3.train, (None, 0)))
-        (_, metrics), _, compile_s, run_s = _timed_call(
+        (state, metrics), _, compile_s, run_s = _timed_call(
             program, (keys, hp), report, label
         )
     else:
@@ -284,10 +284,12 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
             chunks.append(part)
             report(f"{label}: iteration {done}/{config.iterations} ({run_s:.1f} s)")
         metrics = jax.tree.map(lambda *parts: jnp.concatenate(parts, axis=2), *chunks)
-    # Leaves are [S, T_padded, L, ...]: drop the padding trials.
+    # Per-iteration metrics of theta_L, and the learned theta_{L+1} after the
+    # last update. Leaves are [S, T_padded, ...]: drop the padding trials.
+    learned = {"final_k": state.policy.k, "final_sigma": state.policy.sigma}
     arrays = {
         name: value[:, : config.trials]
-        for name, value in to_host(metrics._asdict()).items()
+        for name, value in to_host({**metrics._asdict(), **learned}).items()
     }
     return CellResult(arrays, compile_s, run_s)
 

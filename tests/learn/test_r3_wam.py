@@ -1,0 +1,62 @@
+"""A tiny R^3 run on the Barrett WAM, end to end through the runner, under jit.
+
+2 trials, M = 2 episodes (K = 2 folds), N = 50 steps, 2 iterations: the
+smallest run that exercises both subsystems' fits, IWCV and the MJX rollouts.
+One compile of the arm program takes about 17 s on 2 cores.
+"""
+
+import json
+
+import numpy as np
+
+from r3jax.runner import cli
+
+TINY_FIG9 = """\
+experiment: fig9
+trials: 2
+episodes: [2]
+folds: 2
+steps: 50
+iterations: 2
+gamma: 0.99
+nu_grid: [0.0, 0.5, 1.0]
+eval_episodes: 2
+"""
+
+
+def test_tiny_r3_run_on_the_arm(tmp_path):
+    config = tmp_path / "fig9.yaml"
+    config.write_text(TINY_FIG9)
+    out = tmp_path / "run"
+    status = cli.main(
+        [
+            "run",
+            str(config),
+            "--out",
+            str(out),
+            "--quiet",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+        ]
+    )
+    assert status == 0
+    with np.load(out / "arrays.npz") as stored:
+        arrays = {key: stored[key] for key in stored.files}
+    # [scenarios, trials, iterations, subsystems (roll, pitch), ...]
+    assert arrays["M2/expected_return"].shape == (3, 2, 2, 2)
+    assert arrays["M2/k"].shape == (3, 2, 2, 2, 3)
+    assert arrays["M2/iwcv"].shape == (3, 2, 2, 2, 3)
+    for key, value in arrays.items():
+        assert np.all(np.isfinite(value)), key
+    # Returns are sums of non-positive rewards; the policy moved.
+    assert np.all(arrays["M2/expected_return"] < 0)
+    k = arrays["M2/k"]
+    assert not np.allclose(k[:, :, 0], k[:, :, 1])
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["experiment"] == "fig9" and summary["iterations"] == 2
+    assert set(summary["return"]) == {"NIW", "IW", "R3"}
+    assert set(summary["return_roll"]) == {"NIW", "IW", "R3"}
+    total = np.asarray(summary["return"]["R3"])
+    parts = np.asarray(summary["return_roll"]["R3"]) + summary["return_pitch"]["R3"]
+    np.testing.assert_allclose(total, parts, rtol=1e-6)
+    assert (out / "fig9.png").read_bytes().startswith(b"\x89PNG")

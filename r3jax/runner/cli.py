@@ -9,6 +9,7 @@ import argparse
 import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from r3jax.runner.config import ConfigError, load, to_mapping
@@ -131,23 +132,34 @@ def run(args) -> int:
     names = [experiments.cell_name(m) for m in config.episodes]
     done = parallel.agree([writer and directory.has_cell(name) for name in names])
     cells, timings = {}, {}
-    for m, name, finished in zip(config.episodes, names, done, strict=True):
+    for name, finished in zip(names, done, strict=True):
         if finished:
-            arrays, compile_s, run_s = (
-                directory.load_cell(name) if writer else ({}, 0, 0)
+            cells[name], compile_s, run_s = (
+                directory.load_cell(name) if writer else ({}, 0.0, 0.0)
             )
+            timings[name] = {"compile_seconds": compile_s, "run_seconds": run_s}
             report(f"{config.experiment} {name}: already done, skipped")
-        else:
-            result = experiments.run_cell(config, task, task_params, m, report, mesh)
-            arrays, compile_s, run_s = result
-            if writer:
-                directory.save_cell(name, arrays, compile_s, run_s)
-            report(
-                f"{config.experiment} {name}: done (compile {compile_s:.1f} s, "
-                f"run {run_s:.1f} s)"
-            )
+
+    def run_one(m):
+        name = experiments.cell_name(m)
+        arrays, compile_s, run_s = experiments.run_cell(
+            config, task, task_params, m, report, mesh
+        )
+        if writer:
+            directory.save_cell(name, arrays, compile_s, run_s)
+        report(
+            f"{config.experiment} {name}: done (compile {compile_s:.1f} s, "
+            f"run {run_s:.1f} s)"
+        )
         cells[name] = arrays
         timings[name] = {"compile_seconds": compile_s, "run_seconds": run_s}
+
+    pending = [
+        m for m, finished in zip(config.episodes, done, strict=True) if not finished
+    ]
+    for_each_cell(run_one, pending, parallel.concurrent_cells(mesh, len(pending)))
+    cells = {name: cells[name] for name in names}
+    timings = {name: timings[name] for name in names}
     if not writer:
         return 0
 
@@ -170,6 +182,27 @@ def run(args) -> int:
     return 0
 
 
+def for_each_cell(run_one, pending: list[int], workers: int) -> None:
+    """``run_one(m)`` for every pending cell, ``workers`` at a time.
+
+    XLA releases the GIL while it compiles and runs, so on a CPU-only machine
+    two small cells in two threads take about the wall time of one. When one
+    cell fails or Ctrl-C arrives, the cells not yet started are cancelled and
+    the running ones finish and are saved (a compiled call cannot be
+    interrupted in any case) before the error propagates.
+    """
+    if workers <= 1:
+        for m in pending:
+            run_one(m)
+        return
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="r3jax-cell")
+    try:
+        for future in [pool.submit(run_one, m) for m in pending]:
+            future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
@@ -181,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             "r3jax: interrupted; finished cells are kept, rerun to resume",
             file=sys.stderr,
+            flush=True,
         )
         return 130
 

@@ -165,6 +165,18 @@ def agree(flags: list[bool]) -> list[bool]:
     return [bool(flag) for flag in np.asarray(mask)]
 
 
+def concurrent_cells(mesh: Mesh, pending: int) -> int:
+    """How many cells to run at once: one per core while the cells run on a
+    single CPU device in a single process, else one at a time (a sharded cell
+    already occupies every device, and multi-process cells must run in the
+    same order everywhere)."""
+    if jax.process_count() > 1 or mesh.devices.size > 1:
+        return 1
+    if mesh.devices.flat[0].platform != "cpu":
+        return 1
+    return max(1, min(pending, os.cpu_count() or 1))
+
+
 def process_count() -> int:
     return jax.process_count()
 

@@ -59,8 +59,8 @@ def _stratified_folds(key, dataset_ids, num_folds):
     sorted_ids = dataset_ids[order]
     first_of_dataset = jnp.searchsorted(sorted_ids, sorted_ids, side="left")
     rank_in_dataset = jnp.arange(dataset_ids.shape[0]) - first_of_dataset
-    folds = jnp.empty_like(dataset_ids).at[order].set(rank_in_dataset % num_folds)
-    return folds.astype(jnp.int32)
+    folds = jnp.zeros(dataset_ids.shape, jnp.int32)
+    return folds.at[order].set((rank_in_dataset % num_folds).astype(jnp.int32))
 
 
 def stratified_folds(

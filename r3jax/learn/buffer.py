@@ -28,9 +28,18 @@ class Buffer(NamedTuple):
 
 
 def empty_buffer(
-    capacity: int, num_subsystems: int, num_features: int, dtype
+    capacity: int,
+    episodes_per_dataset: int,
+    num_subsystems: int,
+    num_features: int,
+    dtype,
 ) -> Buffer:
-    """An all-masked buffer of ``capacity`` slots."""
+    """An all-masked buffer of ``capacity`` slots.
+
+    Slot ``i`` will hold an episode of dataset ``i // M``, and carries that
+    ``dataset_id`` from the start: stratified folds drawn over the whole
+    buffer then give every dataset, filled or not, ``M/K`` slots per fold.
+    """
     c, a, b = capacity, num_subsystems, num_features
     zeros = lambda *shape: jnp.zeros(shape, dtype)  # noqa: E731
     return Buffer(
@@ -38,7 +47,7 @@ def empty_buffer(
         returns=zeros(c, a),
         em_weights=zeros(c, a),
         log_p_behaviour=zeros(c, a),
-        dataset_id=jnp.zeros(c, jnp.int32),
+        dataset_id=jnp.arange(c, dtype=jnp.int32) // episodes_per_dataset,
         mask=jnp.zeros(c, bool),
     )
 

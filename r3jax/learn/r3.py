@@ -48,7 +48,7 @@ from r3jax.core.policy import GaussianPolicy, linear_features
 from r3jax.core.returns import discounted_returns, transform_returns
 from r3jax.core.stats import episode_stats, trajectory_log_likelihood
 from r3jax.learn.buffer import Buffer, append, empty_buffer
-from r3jax.learn.rollout import Episodes, collect, rollouts
+from r3jax.learn.rollout import Episodes, collect, episode_start, rollout_from
 from r3jax.tasks.base import Task
 
 
@@ -254,7 +254,7 @@ def make_r3(config: R3Config) -> R3:
         sigma = jnp.broadcast_to(hp.init_sigma, (num_sub,))
         return TrainState(
             policy=GaussianPolicy(k, sigma),
-            buffer=empty_buffer(config.capacity, num_sub, num_feat, dtype),
+            buffer=empty_buffer(config.capacity, m, num_sub, num_feat, dtype),
             iteration=jnp.zeros((), jnp.int32),
             key=key_run,
             eval_key=key_eval,
@@ -287,17 +287,25 @@ def make_r3(config: R3Config) -> R3:
     def update(state: TrainState, hp: Hyperparams) -> tuple[TrainState, Metrics]:
         key, key_collect, key_folds = jax.random.split(state.key, 3)
         policy = state.policy
-        # D^L and the Monte Carlo evaluation of theta_L in one batch of
-        # rollouts (one copy of the task's step in the compiled program: the
-        # MJX arm compiles for tens of seconds per copy). The evaluation keys
-        # are the same at every iteration: common random numbers.
-        keys = jnp.concatenate(
-            [
-                jax.random.split(key_collect, m),
-                jax.random.split(state.eval_key, config.eval_episodes),
-            ]
+
+        # D^L and the Monte Carlo evaluation of theta_L run as one batch of
+        # rollouts, so the compiled program holds one copy of the task's step
+        # (the MJX arm compiles for many seconds per copy). The evaluation
+        # starts use the same keys at every iteration (common random numbers)
+        # and are drawn apart from D^L's, so XLA hoists them out of the loop.
+        def starts(keys):
+            return jax.vmap(episode_start, (0, None, None, None, None))(
+                keys, task, hp.task_params, n, policy.sigma.dtype
+            )
+
+        starts_collect = starts(jax.random.split(key_collect, m))
+        starts_eval = starts(jax.random.split(state.eval_key, config.eval_episodes))
+        first_states, noise = jax.tree.map(
+            lambda a, b: jnp.concatenate([a, b]), starts_collect, starts_eval
         )
-        episodes = rollouts(keys, task, hp.task_params, policy, features, n)
+        episodes = jax.vmap(rollout_from, (0, 0, None, None, None, None))(
+            first_states, noise, task, hp.task_params, policy, features
+        )
         collected = jax.tree.map(lambda x: x[:m], episodes)
         batch = summarise_dataset(collected, policy, features, hp.gamma)
         batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))

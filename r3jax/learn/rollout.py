@@ -28,7 +28,8 @@ class Episodes(NamedTuple):
     rewards: jax.Array  # [N, A] rewards r_n = R(s_n, a_n, s_{n+1})
 
 
-def _start(key, task, params, num_steps, dtype):
+def episode_start(key, task, params, num_steps, dtype) -> tuple[Any, jax.Array]:
+    """An episode's randomness: ``s_1 ~ P_1`` and the noise ``eps: [N, A]``."""
     key_reset, key_noise = jax.random.split(key)
     noise = jax.random.normal(key_noise, (num_steps, task.num_subsystems), dtype)
     return task.reset(key_reset, params), noise
@@ -48,7 +49,19 @@ def rollout(
     num_steps: int,
 ) -> Episodes:
     """One recorded episode of ``num_steps`` steps: leaves ``[N, A, ...]``."""
-    state, noise = _start(key, task, params, num_steps, policy.sigma.dtype)
+    state, noise = episode_start(key, task, params, num_steps, policy.sigma.dtype)
+    return rollout_from(state, noise, task, params, policy, features)
+
+
+def rollout_from(
+    state: Any,
+    noise: jax.Array,
+    task: Task,
+    params: Any,
+    policy: GaussianPolicy,
+    features: Features,
+) -> Episodes:
+    """A recorded episode from a drawn start (:func:`episode_start`)."""
 
     def step(state, eps):
         action, next_state = _act(task, params, policy, features, state, eps)
@@ -69,18 +82,6 @@ def collect(
 ) -> Episodes:
     """``M`` independent recorded episodes: leaves ``[M, N, A, ...]``."""
     keys = jax.random.split(key, num_episodes)
-    return rollouts(keys, task, params, policy, features, num_steps)
-
-
-def rollouts(
-    keys: jax.Array,
-    task: Task,
-    params: Any,
-    policy: GaussianPolicy,
-    features: Features,
-    num_steps: int,
-) -> Episodes:
-    """One recorded episode per key in ``keys: [E]``: leaves ``[E, N, A, ...]``."""
     return jax.vmap(rollout, (0, None, None, None, None, None))(
         keys, task, params, policy, features, num_steps
     )
@@ -96,7 +97,7 @@ def discounted_return(
     gamma: float | jax.Array,
 ) -> jax.Array:
     """``R(d)`` of one episode, accumulated on the fly (nothing recorded): ``[A]``."""
-    state, noise = _start(key, task, params, num_steps, policy.sigma.dtype)
+    state, noise = episode_start(key, task, params, num_steps, policy.sigma.dtype)
     zero = jnp.zeros(task.num_subsystems, noise.dtype)
 
     def step(carry, eps):

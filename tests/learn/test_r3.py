@@ -138,3 +138,21 @@ def test_r3_learns_on_the_plate():
     gain = returns[:, -3:].mean(axis=1) - returns[:, 0]
     assert gain.mean() > 0.1, f"mean gain {gain.mean():.3f}"
     assert (gain > 0).mean() >= 0.75
+
+
+def test_folds_are_stratified_while_the_buffer_fills():
+    # Empty slots already carry the dataset they will hold, so the folds the
+    # loop draws over the whole buffer give each dataset M/K episodes per fold.
+    from r3jax.core.iwcv import stratified_folds
+
+    state = R3_SMALL.init(jax.random.key(0), HP)
+    np.testing.assert_array_equal(
+        state.buffer.dataset_id, np.arange(SMALL.capacity) // SMALL.episodes
+    )
+    for seed in range(20):
+        folds = np.asarray(
+            stratified_folds(jax.random.key(seed), state.buffer.dataset_id, 5)
+        )
+        for dataset in range(SMALL.iterations):
+            in_dataset = folds[np.asarray(state.buffer.dataset_id) == dataset]
+            np.testing.assert_array_equal(np.bincount(in_dataset, minlength=5), 1)

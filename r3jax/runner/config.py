@@ -59,7 +59,9 @@ class BaseConfig:
       sigma_floor: lower bound on every learned ``sigma``.
       task: overrides of the task's parameters, by field name (for the plate:
         ``init_low``/``init_high`` bound the initial state ``(x, xdot)``).
-      devices: shard the trial axis over this many devices (``auto`` for all).
+      devices: shard the trial axis over this many devices; ``auto`` (the
+        default) uses every accelerator, or one CPU device per core on a
+        CPU-only machine (see :mod:`r3jax.runner.parallel`).
     """
 
     experiment: str
@@ -74,7 +76,7 @@ class BaseConfig:
     eval_episodes: int = 300
     sigma_floor: float = 1e-3
     task: dict[str, Any] = field(default_factory=dict)
-    devices: int | str = 1
+    devices: int | str = "auto"
 
     @property
     def task_name(self) -> str:

@@ -51,7 +51,7 @@ from r3jax.runner.config import (
     OneStepConfig,
     scenario_nu,
 )
-from r3jax.runner.parallel import padded_trial_keys, place, to_host
+from r3jax.runner.parallel import padded_trial_keys, place, to_host, trial_sharding
 
 Report = Callable[[str], None]
 
@@ -101,11 +101,12 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
     return task, params._replace(**updates)
 
 
-def _timed_call(function, args, report: Report, label: str):
+def _timed_call(function, args, report: Report, label: str, out_shardings=None):
     """Compile ``function`` for ``args``, run it, and time both phases."""
     report(f"{label}: compiling")
     start = time.perf_counter()
-    compiled = jax.jit(function).lower(*args).compile()
+    jitted = jax.jit(function, out_shardings=out_shardings)
+    compiled = jitted.lower(*args).compile()
     compile_seconds = time.perf_counter() - start
     report(f"{label}: compiled in {compile_seconds:.1f} s; running")
     start = time.perf_counter()
@@ -263,7 +264,13 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
             program, (keys, hp), report, label
         )
     else:
-        init = jax.jit(with_key_data(batched(r3.init, (None, 0))))
+        # Every leaf of the state and the metrics is [S, T, ...]: keep the
+        # trial axis sharded between chunks, so each chunk is called with the
+        # shardings it was compiled for.
+        by_trial = trial_sharding(mesh, axis=1)
+        init = jax.jit(
+            with_key_data(batched(r3.init, (None, 0))), out_shardings=by_trial
+        )
         state = init(keys, hp)
         compile_s = run_s = 0.0
         chunks, done, compiled = [], 0, {}
@@ -272,7 +279,7 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
             if size not in compiled:
                 program = batched(lambda s, h, n=size: r3.run(s, h, n), (0, 0))
                 (state, part), compiled[size], c_s, r_s = _timed_call(
-                    program, (state, hp), report, label
+                    program, (state, hp), report, label, out_shardings=by_trial
                 )
                 compile_s += c_s
             else:

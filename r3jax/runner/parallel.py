@@ -119,6 +119,11 @@ def trial_mesh(devices: int | str) -> Mesh:
     return Mesh(np.asarray(chosen), (TRIALS,), axis_types=(AxisType.Auto,))
 
 
+def trial_sharding(mesh: Mesh, axis: int) -> NamedSharding:
+    """Arrays sharded along ``axis`` over the mesh's trial axis."""
+    return NamedSharding(mesh, PartitionSpec(*([None] * axis), TRIALS))
+
+
 def padded_trial_keys(keys: jax.Array, mesh: Mesh, pad_key: jax.Array) -> jax.Array:
     """Pad ``keys: [T]`` with fresh keys up to a multiple of the mesh size."""
     size = mesh.devices.size

@@ -82,12 +82,18 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
     import jax
 
     if cache_dir and cache_dir.lower() == "none":
+        from r3jax.runner import programs
+
+        programs.enable(None)
         return None
     path = Path(cache_dir) if cache_dir else DEFAULT_CACHE_DIR
     path.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from r3jax.runner import programs
+
+    programs.enable(path / "r3jax-programs")
     return str(path)
 
 

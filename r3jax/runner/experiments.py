@@ -44,12 +44,14 @@ from r3jax.learn.r3 import (
     record_dataset,
 )
 from r3jax.learn.rollout import expected_return
+from r3jax.runner import programs
 from r3jax.runner.config import (
     BaseConfig,
     ConfigError,
     IteratedConfig,
     OneStepConfig,
     scenario_nu,
+    to_mapping,
 )
 from r3jax.runner.parallel import padded_trial_keys, place, to_host, trial_sharding
 
@@ -101,12 +103,25 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
     return task, params._replace(**updates)
 
 
-def _timed_call(function, args, report: Report, label: str, out_shardings=None):
+def _identity(config: BaseConfig, episodes: int, role: str) -> dict:
+    """What names a cell's program in :mod:`r3jax.runner.programs`."""
+    resolved = to_mapping(config)
+    resolved.pop("seed")  # the seed only changes the program's inputs
+    return {
+        "config": resolved,
+        "cell": episodes,
+        "role": role,
+        "task": config.task_name,
+    }
+
+
+def _timed_call(
+    function, args, report: Report, label: str, identity: dict, out_shardings=None
+):
     """Compile ``function`` for ``args``, run it, and time both phases."""
     report(f"{label}: compiling")
     start = time.perf_counter()
-    jitted = jax.jit(function, out_shardings=out_shardings)
-    compiled = jitted.lower(*args).compile()
+    compiled = programs.lower(function, args, identity, out_shardings).compile()
     compile_seconds = time.perf_counter() - start
     report(f"{label}: compiled in {compile_seconds:.1f} s; running")
     start = time.perf_counter()
@@ -202,7 +217,10 @@ def run_one_step_cell(config, task, task_params, episodes, report, mesh):
     program = jax.vmap(trial, (0, None))
     label = f"{config.experiment} {cell_name(episodes)} ({config.trials} trials)"
     args = (sharded_trial_keys(config, episodes, mesh), place(task_params, mesh, None))
-    out, _, compile_s, run_s = _timed_call(with_key_data(program), args, report, label)
+    identity = _identity(config, episodes, "one-step")
+    out, _, compile_s, run_s = _timed_call(
+        with_key_data(program), args, report, label, identity
+    )
     arrays = {k: v[: config.trials] for k, v in to_host(out).items()}
     return CellResult(arrays, compile_s, run_s)
 
@@ -261,7 +279,7 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
         # Every scenario of a trial gets the same key (common random numbers).
         program = with_key_data(batched(r3.train, (None, 0)))
         (state, metrics), _, compile_s, run_s = _timed_call(
-            program, (keys, hp), report, label
+            program, (keys, hp), report, label, _identity(config, episodes, "train")
         )
     else:
         # Every leaf of the state and the metrics is [S, T, ...]: keep the
@@ -279,7 +297,12 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
             if size not in compiled:
                 program = batched(lambda s, h, n=size: r3.run(s, h, n), (0, 0))
                 (state, part), compiled[size], c_s, r_s = _timed_call(
-                    program, (state, hp), report, label, out_shardings=by_trial
+                    program,
+                    (state, hp),
+                    report,
+                    label,
+                    _identity(config, episodes, f"chunk of {size}"),
+                    out_shardings=by_trial,
                 )
                 compile_s += c_s
             else:

@@ -152,21 +152,16 @@ def prepare_inputs(config: Any, episodes: int, keys: Any = None) -> RandomInputs
     import jax.numpy as jnp
 
     from r3jax.core.iwcv import stratified_folds
-    from r3jax.learn.r3 import R3Config
-    from r3jax.runner.experiments import make_task, scenario_hyperparams, trial_keys
+    from r3jax.runner.experiments import (
+        make_task,
+        r3_config,
+        scenario_hyperparams,
+        trial_keys,
+    )
 
     task, task_params = make_task(config)
     hp = jax.tree.map(lambda x: x[0], scenario_hyperparams(config, task, task_params))
-    cfg = R3Config(
-        task=task,
-        iterations=config.iterations,
-        episodes=episodes,
-        steps=config.steps,
-        folds=config.folds,
-        normalizer=config.normalizer,
-        eval_episodes=config.eval_episodes,
-        nu_grid_size=len(config.nu_grid),
-    )
+    cfg = r3_config(config, task, episodes)
     num_sub, num_feat = task.num_subsystems, cfg.num_features
     m, n, capacity = episodes, config.steps, cfg.capacity
     dtype = hp.init_sigma.dtype

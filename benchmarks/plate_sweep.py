@@ -59,11 +59,12 @@ import jax.numpy as jnp
 import numpy as np
 import numpy_r3
 
-from r3jax.learn.r3 import R3Config, make_r3
+from r3jax.learn.r3 import make_r3
 from r3jax.runner.cli import enable_compilation_cache
 from r3jax.runner.config import load
 from r3jax.runner.experiments import (
     make_task,
+    r3_config,
     scenario_hyperparams,
     sharded_trial_keys,
     trial_keys,
@@ -95,18 +96,7 @@ def cell_program(config, episodes: int):
     in the current x64 mode.
     """
     task, task_params = make_task(config)
-    r3 = make_r3(
-        R3Config(
-            task=task,
-            iterations=config.iterations,
-            episodes=episodes,
-            steps=config.steps,
-            folds=config.folds,
-            normalizer=config.normalizer,
-            eval_episodes=config.eval_episodes,
-            nu_grid_size=len(config.nu_grid),
-        )
-    )
+    r3 = make_r3(r3_config(config, task, episodes))
     program = jax.vmap(jax.vmap(r3.train, (0, None)), (None, 0))
     hp = scenario_hyperparams(config, task, task_params)
     if len(jax.devices()) == 1:

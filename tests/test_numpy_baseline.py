@@ -19,9 +19,14 @@ import pytest
 from benchmarks import numpy_r3
 from r3jax.core.iwcv import iwcv_scores_from_stats, stratified_folds
 from r3jax.core.stats import EpisodeStats
-from r3jax.learn.r3 import R3Config, make_r3
+from r3jax.learn.r3 import make_r3
 from r3jax.runner.config import load
-from r3jax.runner.experiments import make_task, scenario_hyperparams, trial_keys
+from r3jax.runner.experiments import (
+    make_task,
+    r3_config,
+    scenario_hyperparams,
+    trial_keys,
+)
 
 CONFIG = load(
     Path(__file__).resolve().parent.parent / "configs" / "fig6.yaml",
@@ -41,18 +46,7 @@ def both():
     """``(r3jax metrics, NumPy metrics)`` of the tiny cell, float64 on both sides."""
     with jax.enable_x64(True):
         task, task_params = make_task(CONFIG)
-        r3 = make_r3(
-            R3Config(
-                task=task,
-                iterations=CONFIG.iterations,
-                episodes=M,
-                steps=CONFIG.steps,
-                folds=CONFIG.folds,
-                normalizer=CONFIG.normalizer,
-                eval_episodes=CONFIG.eval_episodes,
-                nu_grid_size=len(CONFIG.nu_grid),
-            )
-        )
+        r3 = make_r3(r3_config(CONFIG, task, M))
         program = jax.jit(jax.vmap(jax.vmap(r3.train, (0, None)), (None, 0)))
         hp = scenario_hyperparams(CONFIG, task, task_params)
         metrics = program(trial_keys(CONFIG, M), hp)[1]

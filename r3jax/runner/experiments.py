@@ -251,8 +251,9 @@ def scenario_hyperparams(config: IteratedConfig, task, task_params) -> Hyperpara
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *stacked)
 
 
-def run_iterated_cell(config, task, task_params, episodes, report, mesh):
-    r3_config = R3Config(
+def r3_config(config: IteratedConfig, task, episodes: int) -> R3Config:
+    """The static :class:`R3Config` of one cell of an iterated experiment."""
+    return R3Config(
         task=task,
         iterations=config.iterations,
         episodes=episodes,
@@ -262,7 +263,10 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
         eval_episodes=config.eval_episodes,
         nu_grid_size=len(config.nu_grid),
     )
-    r3 = make_r3(r3_config)
+
+
+def run_iterated_cell(config, task, task_params, episodes, report, mesh):
+    r3 = make_r3(r3_config(config, task, episodes))
     hp = place(scenario_hyperparams(config, task, task_params), mesh, None)
     keys = sharded_trial_keys(config, episodes, mesh)
 

@@ -205,23 +205,21 @@ def test_bad_input_exits_2_with_one_line_and_no_run_directory(run, tmp_path, cas
     assert not (tmp_path / "out").exists()
 
 
-def test_missing_file_in_a_subprocess_has_no_traceback(tmp_path):
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "r3jax",
-            "run",
-            str(tmp_path / "missing.yaml"),
-            "--out",
-            str(tmp_path / "out"),
-        ],
+def _in_a_new_process(cwd, *args, timeout=300):
+    """``python -m r3jax run ARGS`` as a user runs it, from ``cwd``."""
+    return subprocess.run(
+        [sys.executable, "-m", "r3jax", "run", *map(str, args)],
         capture_output=True,
         text=True,
-        env=env,
-        cwd=tmp_path,
-        timeout=120,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+        cwd=cwd,
+        timeout=timeout,
+    )
+
+
+def test_missing_file_in_a_subprocess_has_no_traceback(tmp_path):
+    result = _in_a_new_process(
+        tmp_path, tmp_path / "missing.yaml", "--out", tmp_path / "out"
     )
     assert result.returncode == 2
     assert "missing.yaml" in result.stderr and "cannot read" in result.stderr
@@ -231,24 +229,13 @@ def test_missing_file_in_a_subprocess_has_no_traceback(tmp_path):
 
 def test_smoke_config_through_the_console_command(tmp_path, cache_dir):
     """The shipped smoke sweep, as a user runs it: a fresh process."""
-    env = dict(os.environ, PYTHONPATH=str(REPO))
-    result = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "r3jax",
-            "run",
-            str(REPO / "configs" / "smoke.yaml"),
-            "--out",
-            str(tmp_path / "smoke"),
-            "--cache-dir",
-            cache_dir,
-        ],
-        capture_output=True,
-        text=True,
-        env=env,
-        cwd=tmp_path,
-        timeout=300,
+    result = _in_a_new_process(
+        tmp_path,
+        REPO / "configs" / "smoke.yaml",
+        "--out",
+        tmp_path / "smoke",
+        "--cache-dir",
+        cache_dir,
     )
     assert result.returncode == 0, result.stderr
     assert "compiling" in result.stdout and "R3" in result.stdout

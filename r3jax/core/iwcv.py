@@ -63,15 +63,13 @@ def _stratified_folds(key, dataset_ids, num_folds):
     return folds.at[order].set((rank_in_dataset % num_folds).astype(jnp.int32))
 
 
-def stratified_folds(
-    key: jax.Array, dataset_ids: jax.Array, num_folds: int
-) -> jax.Array:
+def stratified_folds(key: jax.Array, dataset_ids: jax.Array, K: int) -> jax.Array:
     """Random fold ids ``[E]`` with ``M/K`` episodes of every dataset in each fold.
 
     Args:
       key: PRNG key.
       dataset_ids: ``[E]`` integers naming the dataset ``D^l`` of each episode.
-      num_folds: ``K``, static.
+      K: the number of folds, static.
 
     Raises:
       ValueError: if ``K < 2`` or a dataset's size is not divisible by ``K``
@@ -80,10 +78,10 @@ def stratified_folds(
     if not isinstance(dataset_ids, jax.core.Tracer):
         _, counts = np.unique(np.asarray(dataset_ids), return_counts=True)
         for count in counts:
-            check_fold_layout(int(count), num_folds)
-    elif num_folds < 2:
-        raise ValueError(f"IWCV needs K >= 2 folds, got K = {num_folds}")
-    return _stratified_folds(key, jnp.asarray(dataset_ids), num_folds)
+            check_fold_layout(int(count), K)
+    elif K < 2:
+        raise ValueError(f"IWCV needs K >= 2 folds, got K = {K}")
+    return _stratified_folds(key, jnp.asarray(dataset_ids), K)
 
 
 def _self_normalised(log_w, returns, use):

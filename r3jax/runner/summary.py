@@ -127,9 +127,8 @@ def _iterated(config, cells):
             )
             if len(subsystems) > 1:
                 for a, name in enumerate(subsystems):
-                    per_m[f"return_{name}"][scenario] = mean_and_se(returns[s, ..., a])[
-                        0
-                    ]
+                    mean, _ = mean_and_se(returns[s, ..., a])
+                    per_m[f"return_{name}"][scenario] = mean
             if scenario_nu(scenario) is None:
                 # [L] mean over trials (and over subsystems for the arm).
                 per_m["nu_chosen"][scenario] = (
@@ -142,9 +141,9 @@ def _iterated(config, cells):
         (only,) = [str(m) for m in config.episodes]
         curves = {key: value[only] for key, value in curves.items()}
     else:
+        # The documented Fig. 6 layout: R3's curve per M (empty without R3).
         curves["nu_chosen"] = {
-            m: value.get("R3", next(iter(value.values()), []))
-            for m, value in curves["nu_chosen"].items()
+            m: value.get("R3", []) for m, value in curves["nu_chosen"].items()
         }
     out.update(curves)
     return out

@@ -2,17 +2,18 @@
 
 JAX's persistent compilation cache skips XLA's compile on a warm run, but not
 the Python tracing and lowering in front of it, which for a Fig. 6 cell costs
-about 0.7 s (the measured warm ``r3jax run`` spent a third of its wall time
-there). This cache stores each cell's lowered program with ``jax.export`` and,
-on the next run, compiles the stored program directly.
+about 0.7 s (a warm ``r3jax run configs/fig6.yaml`` spent 1.4 of its 4.2 s
+there, ``benchmarks/plate_sweep.py``). This cache stores each cell's lowered
+program with ``jax.export`` and, on the next run, compiles the stored program
+directly.
 
 The key is a hash of everything that determines a program: r3jax's own source
-files and models, the JAX and jaxlib versions, the resolved config (the seed
-aside: it only changes the program's inputs), the cell, the program's role,
-the device count, the x64 mode, and the shapes, dtypes and shardings of the
-arguments. Any failure to export, store or load falls back to tracing, with
-no change in results: the stored module is the same StableHLO that tracing
-produces.
+files and models, the versions of JAX, jaxlib, MuJoCo, MJX and NumPy, the
+resolved config (the seed aside: it only changes the program's inputs), the
+cell, the program's role, the device count, the x64 mode, and the shapes,
+dtypes and shardings of the arguments. Any failure to export, store or load
+falls back to tracing, with no change in results: the stored module is the
+same StableHLO that tracing produces.
 """
 
 import hashlib
@@ -22,6 +23,7 @@ import tempfile
 import warnings
 from collections.abc import Callable
 from functools import cache
+from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -71,13 +73,23 @@ def _describe(args) -> list:
     return [str(jax.tree.structure(args)), [leaf(x) for x in jax.tree.leaves(args)]]
 
 
-def _key(identity: dict, args, out_shardings) -> str:
-    import jaxlib
+@cache
+def _versions() -> dict[str, str]:
+    """Versions of the packages whose code ends up inside a traced program."""
+    out = {}
+    for name in ("jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "absent"
+    return out
 
+
+def _key(identity: dict, args, out_shardings) -> str:
     payload = {
         "identity": identity,
         "source": _source_digest(),
-        "jax": [jax.__version__, jaxlib.__version__],
+        "versions": _versions(),
         "x64": bool(jax.config.jax_enable_x64),
         "devices": [jax.device_count(), jax.default_backend()],
         "args": _describe(args),

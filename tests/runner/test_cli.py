@@ -253,3 +253,17 @@ def test_chunked_run_matches_the_whole_run(fig6_run, run, tmp_path):
     whole, chunked = _arrays(out), _arrays(tmp_path / "chunked")
     for key, value in chunked.items():
         np.testing.assert_allclose(value, whole[key], rtol=1e-5, atol=1e-6, err_msg=key)
+
+
+def test_traced_programs_are_stored_and_reused(fig6_run, cache_dir, run, tmp_path):
+    """The program cache holds the cells' programs; a run that compiles from
+    it reproduces the traced run's arrays bitwise."""
+    stored = sorted((Path(cache_dir) / "r3jax-programs").glob("*.jaxexport"))
+    assert len(stored) >= 2  # the two cells of the tiny Fig. 6 sweep
+    config, out = fig6_run
+    status, _, _ = run(config, tmp_path / "from-store", "--quiet")
+    assert status == 0
+    assert sorted((Path(cache_dir) / "r3jax-programs").glob("*.jaxexport")) == stored
+    first, second = _arrays(out), _arrays(tmp_path / "from-store")
+    for key in first:
+        np.testing.assert_array_equal(first[key], second[key], err_msg=key)

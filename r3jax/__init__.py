@@ -12,11 +12,16 @@ Search", ECML PKDD 2009. The public API:
   and :func:`make_train`.
 """
 
-from r3jax._xla import ensure_cpu_flags, quiet_cpu_cache_warnings
+from r3jax._xla import (
+    ensure_cpu_flags,
+    prefer_fast_cpu_compiles,
+    quiet_cpu_cache_warnings,
+)
 
-# Before JAX loads: both settings are read when its backend starts.
+# Before JAX loads: these settings are read when its backend starts.
 quiet_cpu_cache_warnings()
 ensure_cpu_flags()
+prefer_fast_cpu_compiles()
 
 from r3jax.core.aiw import aiw_fit  # noqa: E402
 from r3jax.core.iwcv import iwcv_scores, stratified_folds  # noqa: E402

@@ -1,4 +1,4 @@
-"""XLA settings that MJX needs on the CPU.
+"""XLA settings for the CPU: what MJX needs, and faster compiles.
 
 XLA's CPU "fusion emitters" make the compiled cost of an MJX kinematic chain grow
 roughly exponentially with its length: on this project's 2-core machines a 7-joint
@@ -8,6 +8,7 @@ chain's ``mjx.kinematics`` took 93 ms with them and 0.5 ms with
 query, not ``import jax``), so the flag has to be in the environment before that.
 """
 
+import importlib.util
 import os
 import sys
 import warnings
@@ -85,3 +86,35 @@ def quiet_cpu_cache_warnings() -> None:
     """
     if "jax" not in sys.modules:
         os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+
+
+COMPILE_FLAG = "--xla_backend_optimization_level=2"
+
+
+def _accelerator_plugin_installed() -> bool:
+    # GPU and TPU support arrives as JAX plugins (the jax_plugins namespace)
+    # or as libtpu.
+    return any(importlib.util.find_spec(name) for name in ("jax_plugins", "libtpu"))
+
+
+def prefer_fast_cpu_compiles() -> bool:
+    """Let XLA's CPU backend optimise with LLVM -O2 instead of -O3.
+
+    Measured on this project's 2-core CPU for one Fig. 6 cell (M = 20, 20
+    trials, 3 scenarios; ``python benchmarks/plate_sweep.py``): XLA's compile
+    falls from 2.4 s to 1.1 s, the run grows by about 5 %, and every choice of
+    nu in the Fig. 6 sweep stays the same (returns move by float rounding,
+    below 4e-5). Skipped when ``XLA_FLAGS`` already sets the level, when the
+    backend has started, and when an accelerator plugin is installed (the flag
+    is global and would apply to the GPU's code generator too).
+
+    Returns:
+        True when the flag is (or will be) in effect.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" in flags:
+        return COMPILE_FLAG in flags.split()
+    if _backend_started() is not False or _accelerator_plugin_installed():
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {COMPILE_FLAG}".strip()
+    return True

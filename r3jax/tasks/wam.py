@@ -116,12 +116,13 @@ throughputs carry some 10-20 % of noise.
   quiet)::
 
       batch          1        16        64       150
-      MJX       27,206    80,531   140,167   144,104
-      native    32,297   161,227   275,222   318,611
-      ratio       0.84      0.50      0.51      0.45
+      MJX       29,161    89,855   167,414   179,568
+      native    39,365   188,532   321,983   397,754
+      ratio       0.74      0.48      0.52      0.45
 
-  Sharding the batch over two CPU devices did not help (143k at batch 150).
-  Compiling one MJX episode program takes 6-9 s.
+  (with r3jax's LLVM -O2 CPU setting, ``r3jax._xla``). Sharding the batch
+  over two CPU devices did not help (178k at batch 150). Compiling one MJX
+  episode program takes 5-7 s.
 """
 
 from importlib import resources

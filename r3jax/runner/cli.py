@@ -192,7 +192,7 @@ def for_each_cell(run_one, pending: list[int], workers: int) -> None:
     """``run_one(m)`` for every pending cell, ``workers`` at a time.
 
     XLA releases the GIL while it compiles and runs, so on a CPU-only machine
-    two small cells in two threads take about the wall time of one. When one
+    one cell's Python tracing overlaps another's compile. When one
     cell fails or Ctrl-C arrives, the cells not yet started are cancelled and
     the running ones finish and are saved (a compiled call cannot be
     interrupted in any case) before the error propagates.

@@ -111,7 +111,7 @@ def run(args) -> int:
     num_processes = parallel.initialize_distributed(
         args.coordinator, args.num_processes, args.process_id, args.distributed
     )
-    parallel.request_devices(config.devices, num_processes)
+    parallel.request_devices(config.devices, num_processes, config.trials)
     writer = parallel.is_writer()
 
     def report(message):

@@ -60,8 +60,8 @@ class BaseConfig:
       task: overrides of the task's parameters, by field name (for the plate:
         ``init_low``/``init_high`` bound the initial state ``(x, xdot)``).
       devices: shard the trial axis over this many devices; ``auto`` (the
-        default) uses every accelerator, or one CPU device per core on a
-        CPU-only machine (see :mod:`r3jax.runner.parallel`).
+        default) uses every accelerator, or one CPU device per core (at
+        most one per trial) on a CPU-only machine (see :mod:`r3jax.runner.parallel`).
     """
 
     experiment: str

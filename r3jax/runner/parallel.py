@@ -8,10 +8,11 @@ the hyper-parameters are replicated. No code path changes: one device, eight
 GPUs, or several hosts run the same program.
 
 * ``devices: auto`` uses every device: all accelerators, or on a CPU-only
-  machine one CPU device per core (XLA runs each CPU device on its own
-  thread, and these small per-trial programs scale better across devices than
-  inside one). ``devices: N`` uses the first ``N`` devices (on the CPU it
-  creates ``N`` CPU devices when JAX has not started yet).
+  machine one CPU device per core, at most one per trial (XLA runs each CPU
+  device on its own thread, and these small per-trial programs scale better
+  across devices than inside one). ``devices: N`` uses the first ``N``
+  devices (on the CPU it creates ``N`` CPU devices when JAX has not started
+  yet).
 * A trial count that does not divide the device count is padded with extra
   trials (their own keys), which are computed and then discarded: the real
   trials' results do not depend on the padding.
@@ -71,11 +72,15 @@ def initialize_distributed(
     return int(getattr(global_state, "num_processes", None) or num_processes or 1)
 
 
-def request_devices(devices: int | str, num_processes: int = 1) -> None:
+def request_devices(
+    devices: int | str, num_processes: int = 1, trials: int | None = None
+) -> None:
     """On a CPU-only machine, create the CPU devices a config asks for.
 
-    Must run before JAX's backend starts; afterwards (or when the user set the
-    count) it does nothing, and :func:`trial_mesh` reports what is missing.
+    ``auto`` means one per core, but no more than there are ``trials`` (more
+    devices would only compute padding trials). Must run before JAX's backend
+    starts; afterwards (or when the user set the count) it does nothing, and
+    :func:`trial_mesh` reports what is missing.
     """
     if _backend_started() or jax.config.jax_num_cpu_devices != -1:
         return
@@ -83,6 +88,8 @@ def request_devices(devices: int | str, num_processes: int = 1) -> None:
         return
     if devices == "auto":
         count = os.cpu_count() or 1
+        if trials is not None:
+            count = min(count, -(-trials // num_processes))
     else:  # N devices in total, spread over the processes
         count = -(-int(devices) // num_processes)
     jax.config.update("jax_num_cpu_devices", max(count, 1))

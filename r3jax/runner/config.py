@@ -22,6 +22,8 @@ from typing import Any
 
 import yaml
 
+from r3jax.core.iwcv import NORMALIZERS
+
 
 class ConfigError(ValueError):
     """A bad config: the message names the file and the offending key."""
@@ -32,8 +34,6 @@ class ConfigError(ValueError):
         super().__init__(f"{where}: {message}")
 
 
-EXPERIMENTS = ("fig4", "fig5", "fig6", "fig9")
-NORMALIZERS = ("stable", "ordinary", "pooled")
 TENTH_GRID = tuple(round(0.1 * i, 1) for i in range(11))
 
 
@@ -128,6 +128,9 @@ CONFIG_CLASSES = {
     "fig6": IteratedConfig,
     "fig9": IteratedConfig,
 }
+
+
+EXPERIMENTS = tuple(CONFIG_CLASSES)
 
 
 def scenario_nu(name: str) -> float | None:

@@ -27,3 +27,24 @@ def random_problem(seed, num_episodes=10, num_steps=6, num_features=2, spread=1.
         log_w=spread * rng.normal(size=num_episodes),
         log_p_behaviour=rng.normal(size=num_episodes) - 5.0,
     )
+
+
+def terminated_steps(num_episodes, num_steps, seed=0):
+    """A step mask ``[E, N]`` of episodes that end early.
+
+    Episode 0 ends after its first step, episode 1 runs to the end, and the
+    others end at random lengths in ``[1, N]``.
+    """
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(1, num_steps + 1, size=num_episodes)
+    lengths[0], lengths[1] = 1, num_steps
+    return np.arange(num_steps)[None, :] < lengths[:, None]
+
+
+def poison_ended_steps(p, step_mask):
+    """NaN into ``phi`` and ``actions`` after termination: must not matter."""
+    ended = ~step_mask
+    p = dict(p)
+    p["phi"] = np.where(ended[..., None], np.nan, p["phi"])
+    p["actions"] = np.where(ended, np.nan, p["actions"])
+    return p

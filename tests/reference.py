@@ -2,6 +2,10 @@
 
 Per-step Python loops and nothing clever: these are meant to be read against
 Eqs. (4), (7) and the IWCV score of Sec. 3.2 line by line, not to be fast.
+
+``step_mask[e, n]`` is False for the steps after episode ``e`` terminated: a
+trajectory is the steps it actually took, so every sum over ``n`` below skips
+the others, and an episode's ``N_d`` counts the steps left.
 """
 
 import math
@@ -17,27 +21,35 @@ def log_pi(a, phi, k, sigma):
     )
 
 
-def log_p_trajectory(phi_e, a_e, k, sigma):
-    """log prod_n pi(a_n | s_n; theta) of one episode (Eq. (1) without P_1, P_T)."""
-    return sum(log_pi(a_e[n], phi_e[n], k, sigma) for n in range(len(a_e)))
+def log_p_trajectory(phi_e, a_e, k, sigma, alive_e=None):
+    """log prod_n pi(a_n | s_n; theta) of one episode (Eq. (1) without P_1, P_T),
+    over the steps it took (``alive_e[n]``)."""
+    steps = range(len(a_e))
+    if alive_e is not None:
+        steps = [n for n in steps if alive_e[n]]
+    return sum(log_pi(a_e[n], phi_e[n], k, sigma) for n in steps)
 
 
-def aiw_fit(phi, actions, returns, log_w, nu, mask=None):
+def aiw_fit(phi, actions, returns, log_w, nu, mask=None, step_mask=None):
     """Eq. (7) with c_d = R'(d) w(d)^nu; no floor, no ridge."""
     phi = np.asarray(phi, np.float64)
     actions = np.asarray(actions, np.float64)
     num_episodes, num_steps, b = phi.shape
     if mask is None:
         mask = np.ones(num_episodes, bool)
+    if step_mask is None:
+        step_mask = np.ones((num_episodes, num_steps), bool)
     gram = np.zeros((b, b))
     cross = np.zeros(b)
-    total = 0.0
+    total_steps = 0.0  # sum_d c_d N_d
     for e in range(num_episodes):
         if not mask[e]:
             continue
         c = returns[e] * math.exp(nu * log_w[e])
-        total += c
         for n in range(num_steps):
+            if not step_mask[e, n]:
+                continue
+            total_steps += c
             for i in range(b):
                 cross[i] += c * actions[e, n] * phi[e, n, i]
                 for j in range(b):
@@ -49,8 +61,9 @@ def aiw_fit(phi, actions, returns, log_w, nu, mask=None):
             continue
         c = returns[e] * math.exp(nu * log_w[e])
         for n in range(num_steps):
-            rss += c * (actions[e, n] - k @ phi[e, n]) ** 2
-    sigma = math.sqrt(rss / (num_steps * total))
+            if step_mask[e, n]:
+                rss += c * (actions[e, n] - k @ phi[e, n]) ** 2
+    sigma = math.sqrt(rss / total_steps)
     return k, sigma
 
 
@@ -66,8 +79,10 @@ def iwcv_scores(
     num_folds,
     normalizer,
     mask=None,
+    step_mask=None,
 ):
-    """K-fold IWCV of Sec. 3.2 with the fitted policy's weight (DESIGN-NOTES 1)."""
+    """K-fold IWCV of Sec. 3.2 with the fitted policy's weight (docs/design.md,
+    D1)."""
     num_episodes = len(returns_fit)
     if mask is None:
         mask = np.ones(num_episodes, bool)
@@ -77,13 +92,16 @@ def iwcv_scores(
         pooled_num = pooled_den = 0.0
         for fold in range(num_folds):
             train = [mask[e] and fold_ids[e] != fold for e in range(num_episodes)]
-            k, sigma = aiw_fit(phi, actions, returns_fit, log_w_current, nu, train)
+            k, sigma = aiw_fit(
+                phi, actions, returns_fit, log_w_current, nu, train, step_mask
+            )
             numerator = denominator = 0.0
             count = 0
             for e in range(num_episodes):
                 if not mask[e] or fold_ids[e] != fold:
                     continue
-                log_p = log_p_trajectory(phi[e], actions[e], k, sigma)
+                alive_e = None if step_mask is None else step_mask[e]
+                log_p = log_p_trajectory(phi[e], actions[e], k, sigma, alive_e)
                 w = math.exp(log_p - log_p_behaviour[e])
                 numerator += returns_eval[e] * w
                 denominator += w

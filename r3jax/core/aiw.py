@@ -5,7 +5,12 @@ Given episodes ``d`` drawn by earlier policies ``theta_l``, EM weights
 AIW with flattening parameter ``nu`` in [0, 1] sets ``c_d = R'(d) w(d)^nu`` and
 
     k     = (sum_d c_d sum_n phi_n phi_n^T)^{-1} (sum_d c_d sum_n a_n phi_n),
-    sigma^2 = (sum_d c_d sum_n (a_n - k^T phi_n)^2) / (N sum_d c_d).
+    sigma^2 = (sum_d c_d sum_n (a_n - k^T phi_n)^2) / (sum_d c_d N_d).
+
+The sums over ``n`` run over the ``N_d`` steps an episode took before it
+terminated (``N_d = N`` when it never does; :mod:`r3jax.core.stats`), so the
+paper's ``N sum_d c_d`` becomes ``sum_d c_d N_d``, the same thing for
+episodes of equal length.
 
 ``nu = 0`` is NIW (no importance weight), ``nu = 1`` is IW.
 
@@ -167,6 +172,7 @@ def aiw_fit(
     nu: jax.Array,
     mask: jax.Array | None = None,
     sigma_floor: float | jax.Array = SIGMA_FLOOR,
+    step_mask: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """The AIW regression of Eq. (7) for one subsystem.
 
@@ -180,12 +186,15 @@ def aiw_fit(
       mask: optional ``[E]`` booleans switching episodes off (fixed-capacity
         buffers).
       sigma_floor: lower bound on the returned ``sigma``.
+      step_mask: optional ``[E, N]`` booleans, ``False`` for the steps after
+        an episode terminated; the sums of Eq. (7) and its step count ``N``
+        run over the steps left on.
 
     Returns:
       ``(k [b], sigma [])``, never NaN.
     """
     return fit_from_stats(
-        episode_stats(phi, actions), returns, log_w, nu, mask, sigma_floor
+        episode_stats(phi, actions, step_mask), returns, log_w, nu, mask, sigma_floor
     )
 
 

@@ -207,6 +207,7 @@ def iwcv_scores(
     normalizer: str = "stable",
     mask: jax.Array | None = None,
     sigma_floor: float | jax.Array = SIGMA_FLOOR,
+    step_mask: jax.Array | None = None,
 ) -> jax.Array:
     """The K-fold IWCV score of AIW(nu) for every ``nu`` in the grid.
 
@@ -224,12 +225,16 @@ def iwcv_scores(
       normalizer: ``"stable"``, ``"ordinary"`` or ``"pooled"`` (module doc).
       mask: optional ``[E]`` booleans switching episodes off.
       sigma_floor: lower bound on the fitted ``sigma``.
+      step_mask: optional ``[E, N]`` booleans, ``False`` for the steps after
+        an episode terminated: the fits and the validation likelihoods (and so
+        the weights) run over the steps taken. ``log_p_behaviour`` and
+        ``log_w_current`` must be computed over the same steps.
 
     Returns:
       ``[G]`` IWCV estimates of ``J(theta_{L+1}(nu))``.
     """
     return iwcv_scores_from_stats(
-        episode_stats(phi, actions),
+        episode_stats(phi, actions, step_mask),
         returns_fit,
         returns_eval,
         log_p_behaviour,

@@ -1,11 +1,12 @@
 """Per-episode sufficient statistics of the linear Gaussian policy.
 
-Every quantity R^3 needs from an episode ``d = {(s_n, a_n)}_{n=1}^N`` of one
-subsystem enters through three sums,
+Every quantity R^3 needs from an episode ``d = {(s_n, a_n)}_{n=1}^{N_d}`` of
+one subsystem enters through three sums and a count,
 
     gram_d  = sum_n phi(s_n) phi(s_n)^T     [b, b]
     cross_d = sum_n a_n phi(s_n)             [b]
-    sq_d    = sum_n a_n^2                    [],
+    sq_d    = sum_n a_n^2                    []
+    steps_d = N_d                            [],
 
 because the residual sum of squares of any gain vector ``k`` is the quadratic
 
@@ -15,6 +16,14 @@ So the regression of Eq. (7), the trajectory log-likelihood
 ``log prod_n pi(a_n | s_n; theta)`` and the importance weights of every
 candidate policy cost ``O(b^2)`` per episode instead of ``O(N b)``, which is what
 lets the IWCV search of Sec. 3.2 fit ``G x K`` policies at every iteration.
+
+Episodes that end. When a task terminates an episode early (the ball leaves
+the arm's tray), the trajectory is the ``N_d <= N`` steps actually taken: its
+probability ``P(d; theta)``, and so every importance weight, IWCV score and
+regression sum, runs over those steps only. The arrays keep their static
+length ``N``; a step mask ``alive: [E, N]`` switches the steps after
+termination off, and ``steps_d`` counts the steps left on (``docs/design.md``,
+D11).
 
 Precision: ``rss`` is a difference of sums of squares. In float32 its absolute
 error is about ``1e-7 * sq_d``; this matters only when ``sigma`` nears its floor
@@ -38,10 +47,24 @@ class EpisodeStats(NamedTuple):
     steps: jax.Array  # [E]       N, the number of steps
 
 
-def episode_stats(phi: jax.Array, actions: jax.Array) -> EpisodeStats:
-    """Sums over the step axis: ``phi: [E, N, b]``, ``actions: [E, N]``."""
+def episode_stats(
+    phi: jax.Array, actions: jax.Array, step_mask: jax.Array | None = None
+) -> EpisodeStats:
+    """Sums over the step axis: ``phi: [E, N, b]``, ``actions: [E, N]``.
+
+    ``step_mask``: optional ``[E, N]`` booleans, ``False`` for the steps after
+    an episode terminated; they contribute nothing, and ``steps`` counts the
+    steps left on. Masked entries of ``phi`` and ``actions`` may hold any
+    finite or non-finite value: they are zeroed before the sums.
+    """
     phi, actions = jnp.asarray(phi), jnp.asarray(actions)
-    num_steps = jnp.full(actions.shape[:1], actions.shape[1], actions.dtype)
+    if step_mask is None:
+        num_steps = jnp.full(actions.shape[:1], actions.shape[1], actions.dtype)
+    else:
+        step_mask = jnp.asarray(step_mask, bool)
+        phi = jnp.where(step_mask[..., None], phi, 0.0)
+        actions = jnp.where(step_mask, actions, 0.0)
+        num_steps = jnp.sum(step_mask, axis=1).astype(actions.dtype)
     return EpisodeStats(
         gram=jnp.einsum("enb,enc->ebc", phi, phi),
         cross=jnp.einsum("enb,en->eb", phi, actions),

@@ -7,20 +7,52 @@ import pytest
 
 from r3jax.core.aiw import aiw_fit, effective_sample_size
 from tests import reference
-from tests.conftest import random_problem
+from tests.conftest import poison_ended_steps, random_problem, terminated_steps
 
 
 @pytest.mark.parametrize("nu", [0.0, 0.3, 0.7, 1.0])
 @pytest.mark.parametrize("masked", [False, True])
-def test_matches_reference(x64, nu, masked):
+@pytest.mark.parametrize("terminated", [False, True])
+def test_matches_reference(x64, nu, masked, terminated):
     p = random_problem(seed=int(10 * nu) + masked)
     mask = np.arange(10) % 3 != 0 if masked else None
-    k, sigma = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu, mask)
+    step_mask = terminated_steps(10, 6, seed=int(10 * nu)) if terminated else None
     k_ref, sigma_ref = reference.aiw_fit(
-        p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu, mask
+        p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu, mask, step_mask
+    )
+    if terminated:
+        p = poison_ended_steps(p, step_mask)
+    k, sigma = aiw_fit(
+        p["phi"],
+        p["actions"],
+        p["returns_fit"],
+        p["log_w"],
+        nu,
+        mask,
+        step_mask=step_mask,
     )
     np.testing.assert_allclose(k, k_ref, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(sigma, sigma_ref, rtol=1e-6)
+
+
+def test_termination_is_the_same_as_shorter_episodes(x64):
+    # A step mask that ends every episode after 4 of 6 steps must give the
+    # fit of the 4-step episodes themselves.
+    p = random_problem(seed=21)
+    step_mask = np.arange(6)[None, :] < np.full((10, 1), 4)
+    masked = aiw_fit(
+        p["phi"],
+        p["actions"],
+        p["returns_fit"],
+        p["log_w"],
+        0.4,
+        step_mask=step_mask,
+    )
+    short = aiw_fit(
+        p["phi"][:, :4], p["actions"][:, :4], p["returns_fit"], p["log_w"], 0.4
+    )
+    np.testing.assert_allclose(masked[0], short[0], rtol=1e-12)
+    np.testing.assert_allclose(masked[1], short[1], rtol=1e-12)
 
 
 def test_float32_is_close_to_reference():

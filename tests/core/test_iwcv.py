@@ -8,7 +8,7 @@ import pytest
 from r3jax.core.iwcv import iwcv_scores, stratified_folds
 from r3jax.core.stats import episode_stats, trajectory_log_likelihood
 from tests import reference
-from tests.conftest import random_problem
+from tests.conftest import poison_ended_steps, random_problem, terminated_steps
 
 GRID = np.linspace(0.0, 1.0, 6)
 
@@ -21,22 +21,29 @@ def _folds(num_episodes, num_folds, seed=0):
 
 @pytest.mark.parametrize("normalizer", ["stable", "ordinary", "pooled"])
 @pytest.mark.parametrize("masked", [False, True])
-def test_matches_reference(x64, normalizer, masked):
+@pytest.mark.parametrize("terminated", [False, True])
+def test_matches_reference(x64, normalizer, masked, terminated):
     p = random_problem(seed=11 + masked, num_episodes=15)
     folds = np.asarray(_folds(15, 5))
     mask = np.arange(15) < 10 if masked else None
-    args = (
-        p["phi"],
-        p["actions"],
-        p["returns_fit"],
-        p["returns_eval"],
-        p["log_p_behaviour"],
-        p["log_w"],
-        folds,
-        GRID,
-    )
-    scores = iwcv_scores(*args, 5, normalizer, mask)
-    expected = reference.iwcv_scores(*args, 5, normalizer, mask)
+    step_mask = terminated_steps(15, 6, seed=3) if terminated else None
+
+    def args(p):
+        return (
+            p["phi"],
+            p["actions"],
+            p["returns_fit"],
+            p["returns_eval"],
+            p["log_p_behaviour"],
+            p["log_w"],
+            folds,
+            GRID,
+        )
+
+    expected = reference.iwcv_scores(*args(p), 5, normalizer, mask, step_mask)
+    if terminated:
+        p = poison_ended_steps(p, step_mask)
+    scores = iwcv_scores(*args(p), 5, normalizer, mask, step_mask=step_mask)
     assert scores.shape == (len(GRID),)
     np.testing.assert_allclose(scores, expected, rtol=1e-8)
 
@@ -98,6 +105,33 @@ def test_on_policy_weights_are_one(x64):
         for e in range(10)
     ]
     np.testing.assert_allclose(log_p, expected, rtol=1e-10)
+
+
+def test_terminated_likelihoods_match_reference_and_stay_finite(x64):
+    # Episode 0 ends after its first step: a one-step trajectory whose weight
+    # is one density ratio, finite even under a far-away target policy.
+    p = random_problem(seed=16)
+    step_mask = terminated_steps(10, 6, seed=5)
+    poisoned = poison_ended_steps(p, step_mask)
+    stats = episode_stats(poisoned["phi"], poisoned["actions"], step_mask)
+    np.testing.assert_array_equal(stats.steps, step_mask.sum(axis=1))
+    behaviour, target = (jnp.array([0.2, -0.1]), 0.4), (jnp.array([5.0, 3.0]), 0.05)
+    log_p = trajectory_log_likelihood(stats, *behaviour)
+    expected = [
+        reference.log_p_trajectory(p["phi"][e], p["actions"][e], *behaviour, alive)
+        for e, alive in enumerate(step_mask)
+    ]
+    np.testing.assert_allclose(log_p, expected, rtol=1e-10)
+    log_w = trajectory_log_likelihood(stats, *target) - log_p
+    assert np.all(np.isfinite(log_w))
+    one_step = reference.log_p_trajectory(
+        p["phi"][0, :1], p["actions"][0, :1], *target
+    ) - reference.log_p_trajectory(p["phi"][0, :1], p["actions"][0, :1], *behaviour)
+    np.testing.assert_allclose(log_w[0], one_step, rtol=1e-10)
+    # On-policy weights are 1 for terminated episodes too.
+    np.testing.assert_array_equal(
+        trajectory_log_likelihood(stats, *behaviour) - log_p, 0.0
+    )
 
 
 def test_folds_are_stratified():

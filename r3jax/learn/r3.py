@@ -36,6 +36,7 @@ from r3jax.core.aiw import (
     effective_sample_size,
     fit_from_stats,
     flattened_log_weights,
+    log_em_weights,
 )
 from r3jax.core.iwcv import (
     NORMALIZERS,
@@ -175,8 +176,12 @@ class Metrics(NamedTuple):
     nu: jax.Array  # [A] flattening parameter used for theta_{L+1}
     iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (computed in every mode)
     ess: jax.Array  # [A] effective sample size of the flattened weights w^nu
+    em_ess: jax.Array  # [A] effective sample size of the regression weights R' w^nu
     k: jax.Array  # [A, b] gains of theta_L
     sigma: jax.Array  # [A] sigma of theta_L
+    expected_return_se: jax.Array  # [] Monte Carlo s.e. of J summed over subsystems
+    eval_steps: jax.Array  # [] mean decisions per evaluation episode (N if none end)
+    eval_completed: jax.Array  # [] fraction of evaluation episodes that never ended
 
 
 class R3(NamedTuple):
@@ -215,11 +220,15 @@ def summarise_dataset(
     """A :class:`Buffer` of the ``M`` recorded ``episodes`` of ``policy``.
 
     All slots masked in, ``dataset_id`` 0; per subsystem, the sufficient
-    statistics, returns ``R(d)``, EM weights ``R'(d)`` and ``log P(d; policy)``.
+    statistics, returns ``R(d)``, EM weights ``R'(d)`` and ``log P(d; policy)``,
+    the last two over the steps taken before the episode terminated.
     """
     num_episodes = episodes.actions.shape[0]
     phi = features(episodes.obs)  # [M, N, A, b]
-    stats = jax.vmap(episode_stats, (2, 2), 1)(phi, episodes.actions)
+    # Per subsystem; the steps after termination are masked out (D11).
+    stats = jax.vmap(episode_stats, (2, 2, None), 1)(
+        phi, episodes.actions, episodes.alive
+    )
     returns = discounted_returns(episodes.rewards, gamma)  # [M, A]
     log_p = jax.vmap(trajectory_log_likelihood, (1, 0, 0), 1)(
         stats, policy.k, policy.sigma
@@ -282,7 +291,10 @@ def make_r3(config: R3Config) -> R3:
             stats, em_weights, log_w, nu, buffer.mask, hp.sigma_floor
         )
         ess = effective_sample_size(flattened_log_weights(log_w, nu), buffer.mask)
-        return k_next, sigma_next, nu, scores, ess
+        em_ess = effective_sample_size(
+            log_em_weights(em_weights, log_w, nu), buffer.mask
+        )
+        return k_next, sigma_next, nu, scores, ess, em_ess
 
     def update(state: TrainState, hp: Hyperparams) -> tuple[TrainState, Metrics]:
         key, key_collect, key_folds = jax.random.split(state.key, 3)
@@ -310,13 +322,15 @@ def make_r3(config: R3Config) -> R3:
         batch = summarise_dataset(collected, policy, features, hp.gamma)
         batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))
         evaluated = discounted_returns(episodes.rewards[m:], hp.gamma)  # [E, A]
+        evaluated_total = jnp.sum(evaluated, axis=1)  # [E]
+        num_eval, dtype = config.eval_episodes, evaluated.dtype
         buffer = append(state.buffer, batch, state.iteration * m)
 
         fold_ids = stratified_folds(key_folds, buffer.dataset_id, config.folds)
         per_sub = _per_subsystem(
             (buffer.stats, buffer.returns, buffer.em_weights, buffer.log_p_behaviour)
         )
-        k_next, sigma_next, nu, scores, ess = jax.vmap(
+        k_next, sigma_next, nu, scores, ess, em_ess = jax.vmap(
             choose_and_fit, (None, 0, 0, None, None, 0)
         )(buffer, policy.k, policy.sigma, fold_ids, hp, per_sub)
 
@@ -326,8 +340,13 @@ def make_r3(config: R3Config) -> R3:
             nu=nu,
             iwcv=scores,
             ess=ess,
+            em_ess=em_ess,
             k=policy.k,
             sigma=policy.sigma,
+            expected_return_se=jnp.std(evaluated_total, ddof=min(1, num_eval - 1))
+            / jnp.sqrt(num_eval),
+            eval_steps=jnp.mean(jnp.sum(episodes.alive[m:], axis=1, dtype=dtype)),
+            eval_completed=jnp.mean(episodes.completed[m:].astype(dtype)),
         )
         next_state = TrainState(
             policy=GaussianPolicy(k_next, sigma_next),

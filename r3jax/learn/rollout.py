@@ -6,6 +6,11 @@ drawn from the episode's key independently of the policy, so two policies
 rolled out with the same key see the same initial state and the same noise:
 common random numbers, which is what makes the Monte Carlo comparison of
 candidate policies in :func:`expected_return` sharp.
+
+A task may end an episode early (``state.done``, :mod:`r3jax.tasks.base`).
+Shapes stay static: all ``N`` steps are simulated, and ``Episodes.alive``
+marks the decisions taken before termination; the rewards of every step count
+in the return.
 """
 
 from collections.abc import Callable
@@ -15,7 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from r3jax.core.policy import GaussianPolicy, sample_action
-from r3jax.tasks.base import Task
+from r3jax.tasks.base import Task, episode_done
 
 Features = Callable[[jax.Array], jax.Array]
 
@@ -26,6 +31,25 @@ class Episodes(NamedTuple):
     obs: jax.Array  # [N, A, d] states s_n at which the actions were taken
     actions: jax.Array  # [N, A] actions as drawn (before the task clips them)
     rewards: jax.Array  # [N, A] rewards r_n = R(s_n, a_n, s_{n+1})
+    alive: jax.Array  # [N] bool: a_n was a decision (no earlier state was done)
+    completed: jax.Array  # [] bool: no state of the episode, s_{N+1} included, was done
+
+
+def alive_steps(done_after: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The step mask from the per-step termination flags.
+
+    Args:
+      done_after: ``[..., N]`` bools, ``done(s_{n+1})`` of each transition.
+
+    Returns:
+      ``(alive [..., N], completed [...])``: step ``n`` is alive when no state
+      before ``s_n`` reported done (so the step that terminates an episode is
+      its last decision, and a flag that drops back to False later changes
+      nothing); ``completed`` when no state did, ``s_{N+1}`` included.
+    """
+    ended = jnp.cumsum(done_after, axis=-1) > 0  # [..., N] ended by s_{n+1}
+    alive = jnp.concatenate([jnp.ones_like(ended[..., :1]), ~ended[..., :-1]], axis=-1)
+    return alive, ~ended[..., -1]
 
 
 def episode_start(key, task, params, num_steps, dtype) -> tuple[Any, jax.Array]:
@@ -65,10 +89,11 @@ def rollout_from(
 
     def step(state, eps):
         action, next_state = _act(task, params, policy, features, state, eps)
-        return next_state, (state.obs, action, next_state.reward)
+        record = (state.obs, action, next_state.reward, episode_done(next_state))
+        return next_state, record
 
-    _, (obs, actions, rewards) = jax.lax.scan(step, state, noise)
-    return Episodes(obs, actions, rewards)
+    _, (obs, actions, rewards, done_after) = jax.lax.scan(step, state, noise)
+    return Episodes(obs, actions, rewards, *alive_steps(done_after))
 
 
 def collect(

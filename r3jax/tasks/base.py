@@ -13,6 +13,20 @@ jitted function) with two pure functions in the style of gymnax and Brax::
 * ``reward``: ``[A]``, ``R(s_n, a_n, s_{n+1})`` of the transition that produced
   this state (zeros after ``reset``).
 
+and optionally a third:
+
+* ``done``: ``[]`` bool, True once the episode has ended (in the style of Brax
+  and gymnax). The transition that produced a ``done`` state is the episode's
+  last decision: the loop masks every later step out of the sufficient
+  statistics, the trajectory likelihoods and so every importance weight and
+  IWCV score (``docs/design.md``, D11). Once a state reports ``done`` the
+  episode stays over, whatever later states say (``reset`` returns a state
+  that is not done). A task without the field
+  never ends. Shapes stay static: ``step`` is still called for all ``N``
+  steps, and the rewards it reports after termination still count in the
+  return (the task decides what an ended episode pays: the arm charges -1 per
+  remaining step, a task that should pay nothing returns zeros).
+
 ``params`` is a pytree of traced numbers (friction, initial-state ranges, ...),
 so one compiled program serves a sweep over them. Both functions must be
 vmappable over keys, states and actions.
@@ -21,6 +35,7 @@ vmappable over keys, states and actions.
 from typing import Any, Protocol
 
 import jax
+import jax.numpy as jnp
 
 
 class Task(Protocol):
@@ -40,3 +55,11 @@ class Task(Protocol):
     def step(self, state: Any, action: jax.Array, params: Any) -> Any:
         """Apply ``action: [A]`` (as sampled; the task clips it) for one step."""
         ...
+
+
+def episode_done(state: Any) -> jax.Array:
+    """``state.done`` as a bool array, or ``False`` for a task that never ends."""
+    done = getattr(state, "done", None)
+    if done is None:
+        return jnp.zeros(jnp.shape(state.reward)[:-1], bool)
+    return jnp.asarray(done, bool)

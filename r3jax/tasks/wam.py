@@ -67,9 +67,12 @@ Off the tray
 The ball is *off the tray* once its in-plane distance from the centre exceeds
 ``rim_radius`` or its centre drops below the tray's mid-plane (both tested on
 the state after each policy step; a NaN state also counts as off). Off is
-absorbing: ``on_tray`` latches to False, ``obs`` stays frozen at the last
-on-tray value, and each remaining step pays ``off_tray_reward`` (default -1,
-in each subsystem) instead of the quadratic reward. -1 is more than the
+absorbing: ``on_tray`` latches to False, the state reports ``done`` (the
+task protocol's termination, :mod:`r3jax.tasks.base`), ``obs`` stays frozen
+at the last on-tray value, and each remaining step pays ``off_tray_reward``
+(default -1, in each subsystem) instead of the quadratic reward. The learning
+loop masks the steps after termination out of the regression and the
+likelihoods; the return still counts their -1. -1 is more than the
 quadratic cost of any state a ball leaving the rim at up to 0.97 m/s with
 ``|a| <= 0.2`` can have (0.0225 + 0.94 + 0.04), so leaving early never pays.
 The physics keeps running (the ball falls freely; no geom but the tray
@@ -336,6 +339,11 @@ class WamState(NamedTuple):
     reward: jax.Array  # [2]: reward of the transition into this state
     on_tray: jax.Array  # []: bool, False once the ball has left the tray
     data: mjx.Data  # the full physics state
+
+    @property
+    def done(self) -> jax.Array:
+        """The task protocol's termination flag: the ball has left the tray."""
+        return ~self.on_tray
 
 
 class Wam:

@@ -17,6 +17,8 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
+from r3jax.learn.rollout import alive_steps
+from r3jax.tasks.base import episode_done
 from r3jax.tasks.wam import (
     PHYSICS_STEPS_PER_ACTION,
     PITCH,
@@ -304,9 +306,12 @@ def test_pd_tracks_a_step_in_target(task):
 def test_open_loop_ball_leaves_the_tray(episodes, params):
     """Holding the initial tilt, the ball rolls off well within 4 s."""
     _, (_, obs, reward, on_tray, _) = episodes
+    alive, completed = alive_steps(~on_tray)
     for row in (OPEN_LOOP, OPEN_LOOP_2):
-        assert not on_tray[row, -1]
+        assert not on_tray[row, -1] and not completed[row]
         left = int(np.argmin(on_tray[row]))
+        # The step that drops the ball is the episode's last decision.
+        assert int(np.sum(alive[row])) == left + 1
         assert 50 <= left <= 65  # measured: steps 58 and 57, i.e. after ~0.6 s
         # Off the tray is absorbing: frozen state, constant penalty.
         assert not on_tray[row, left:].any()
@@ -353,6 +358,8 @@ def test_step_shapes_no_nan_and_vmap_equals_loop(task, params):
     assert isinstance(states, WamState)
     assert states.obs.shape == (2, 2, 3) and states.reward.shape == (2, 2)
     assert states.on_tray.shape == (2,) and states.on_tray.dtype == jnp.bool_
+    # The task protocol's termination flag (r3jax.tasks.base) is off-the-tray.
+    np.testing.assert_array_equal(episode_done(states), ~states.on_tray)
     for leaf in jax.tree.leaves(states):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert not jnp.isnan(leaf).any()

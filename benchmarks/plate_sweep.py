@@ -131,7 +131,7 @@ def best_run(compiled, args, repeats: int):
         times.append(time.perf_counter() - start)
         cpu.append(time.process_time() - start_cpu)
     best = int(np.argmin(times))
-    metrics = {k: np.asarray(v) for k, v in out[1]._asdict().items()}
+    metrics = {k: np.asarray(v) for k, v in out[1].arrays().items()}
     return times[best], cpu[best], times, metrics
 
 

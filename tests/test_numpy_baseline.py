@@ -50,7 +50,7 @@ def both():
         program = jax.jit(jax.vmap(jax.vmap(r3.train, (0, None)), (None, 0)))
         hp = scenario_hyperparams(CONFIG, task, task_params)
         metrics = program(trial_keys(CONFIG, M), hp)[1]
-        expected = {name: np.asarray(v) for name, v in metrics._asdict().items()}
+        expected = {name: np.asarray(v) for name, v in metrics.arrays().items()}
         inputs = numpy_r3.prepare_inputs(CONFIG, M)
     problem = numpy_r3.Problem.from_config(CONFIG, M, task_params)
     return expected, numpy_r3.run_cell(problem, inputs)

@@ -1,18 +1,12 @@
 """R^3 as one compiled program: ``make_train(config) -> train(key, hparams)``.
 
-Each iteration ``L = 1, 2, ...`` of Sec. 3 (per subsystem, all in one step):
-
-1. collect ``D^L``: ``M`` episodes of ``N`` steps with the current policy
-   ``theta_L``, and record each episode's sufficient statistics, returns
-   ``R(d)``, EM weights ``R'(d)`` (Eq. (9)) and ``log P(d; theta_L)``;
-2. append them to the buffer that holds ``D^1, ..., D^L``;
-3. choose the flattening parameter ``nu``: fixed (NIW ``nu = 0``, IW ``nu = 1``,
-   or any value), or by K-fold IWCV over a grid (R^3, Sec. 3.2);
-4. refit ``theta_{L+1} = AIW(nu)`` on the whole buffer with the importance
-   weights ``w = P(d; theta_L) / P(d; theta_l)`` (Eq. (7)).
-
-Alongside, ``J(theta_L)`` is estimated by Monte Carlo with one evaluation key
-per trial (common random numbers across iterations and scenarios).
+R^3 is the generic loop of :mod:`r3jax.learn.loop` (collect ``D^L``, buffer
+``D^1..D^L``, evaluate ``J(theta_L)``) with the improver of Sec. 3
+(:func:`r3_improver`): per subsystem, choose the flattening parameter ``nu``
+(fixed: NIW ``nu = 0``, IW ``nu = 1``, or any value; or by K-fold IWCV over a
+grid: R^3, Sec. 3.2) and refit ``theta_{L+1} = AIW(nu)`` on the whole buffer
+with the importance weights ``w = P(d; theta_L) / P(d; theta_l)`` (Eq. (7)).
+With ``reuse`` off it is plain RWR on ``D^L`` alone.
 
 Static configuration (:class:`R3Config`: shapes and loop lengths) is separate
 from traced hyper-parameters (:class:`Hyperparams`: ``nu``, ``gamma``, the
@@ -46,10 +40,18 @@ from r3jax.core.iwcv import (
     stratified_folds,
 )
 from r3jax.core.policy import GaussianPolicy, linear_features
-from r3jax.core.returns import discounted_returns, transform_returns
-from r3jax.core.stats import episode_stats, trajectory_log_likelihood
-from r3jax.learn.buffer import Buffer, append, empty_buffer
-from r3jax.learn.rollout import Episodes, collect, episode_start, rollout_from
+from r3jax.core.stats import trajectory_log_likelihood
+from r3jax.learn.buffer import Buffer
+from r3jax.learn.loop import (
+    Improver,
+    Loop,
+    Metrics,
+    TrainState,
+    make_loop,
+    num_features,
+    record_dataset,
+    summarise_dataset,
+)
 from r3jax.tasks.base import Task
 
 
@@ -102,8 +104,7 @@ class R3Config:
 
     @property
     def num_features(self) -> int:
-        probe = jnp.zeros((self.task.num_subsystems, self.task.obs_dim))
-        return jax.eval_shape(self.features, probe).shape[-1]
+        return num_features(self)
 
 
 class Hyperparams(NamedTuple):
@@ -119,6 +120,8 @@ class Hyperparams(NamedTuple):
         elementwise (scalars or ``[A, b]``).
       init_sigma: initial ``sigma`` (scalar or ``[A]``).
       task_params: the task's parameter pytree.
+      reuse: fit on the whole buffer ``D^1..D^L`` (R^3, NIW, IW) or, when
+        false, on ``D^L`` alone (plain RWR without sample reuse).
     """
 
     nu: jax.Array
@@ -130,6 +133,7 @@ class Hyperparams(NamedTuple):
     init_k_high: jax.Array
     init_sigma: jax.Array
     task_params: Any
+    reuse: jax.Array
 
 
 def hyperparams(
@@ -144,6 +148,7 @@ def hyperparams(
     init_k_high=0.1,
     init_sigma=0.2,
     task_params: Any = None,
+    reuse: bool = True,
 ) -> Hyperparams:
     """:class:`Hyperparams` with the paper's defaults, as arrays."""
     as_array = jnp.asarray
@@ -157,90 +162,21 @@ def hyperparams(
         init_k_high=as_array(init_k_high, float),
         init_sigma=as_array(init_sigma, float),
         task_params=task.default_params() if task_params is None else task_params,
+        reuse=as_array(reuse, bool),
     )
 
 
-class TrainState(NamedTuple):
-    policy: GaussianPolicy  # theta_L
-    buffer: Buffer  # D^1, ..., D^{L-1}
-    iteration: jax.Array  # L - 1, counting from 0
-    key: jax.Array
-    eval_key: jax.Array  # fixed for the whole run: common random numbers
+class R3Info(NamedTuple):
+    """What the R^3 improver reports on each update ``theta_L -> theta_{L+1}``."""
 
-
-class Metrics(NamedTuple):
-    """What one iteration reports; the loop stacks them to ``[L, ...]``."""
-
-    expected_return: jax.Array  # [A] Monte Carlo J(theta_L), untransformed
-    sample_return: jax.Array  # [A] mean R(d) over the M episodes of D^L
     nu: jax.Array  # [A] flattening parameter used for theta_{L+1}
     iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (computed in every mode)
     ess: jax.Array  # [A] effective sample size of the flattened weights w^nu
     em_ess: jax.Array  # [A] effective sample size of the regression weights R' w^nu
-    k: jax.Array  # [A, b] gains of theta_L
-    sigma: jax.Array  # [A] sigma of theta_L
-    expected_return_se: jax.Array  # [] Monte Carlo s.e. of J summed over subsystems
-    eval_steps: jax.Array  # [] mean decisions per evaluation episode (N if none end)
-    eval_completed: jax.Array  # [] fraction of evaluation episodes that never ended
 
 
-class R3(NamedTuple):
-    """The algorithm as pure functions over :class:`TrainState`."""
-
-    init: Callable[[jax.Array, Hyperparams], TrainState]
-    update: Callable[[TrainState, Hyperparams], tuple[TrainState, Metrics]]
-    run: Callable[[TrainState, Hyperparams, int], tuple[TrainState, Metrics]]
-    train: Callable[[jax.Array, Hyperparams], tuple[TrainState, Metrics]]
-
-
-def record_dataset(
-    key: jax.Array,
-    task: Task,
-    task_params: Any,
-    policy: GaussianPolicy,
-    features: Callable[[jax.Array], jax.Array],
-    num_episodes: int,
-    num_steps: int,
-    gamma: jax.Array,
-) -> Buffer:
-    """Collect a dataset ``D`` of ``M`` episodes with ``policy`` and summarise it
-    (:func:`summarise_dataset`)."""
-    episodes = collect(
-        key, task, task_params, policy, features, num_episodes, num_steps
-    )
-    return summarise_dataset(episodes, policy, features, gamma)
-
-
-def summarise_dataset(
-    episodes: Episodes,
-    policy: GaussianPolicy,
-    features: Callable[[jax.Array], jax.Array],
-    gamma: jax.Array,
-) -> Buffer:
-    """A :class:`Buffer` of the ``M`` recorded ``episodes`` of ``policy``.
-
-    All slots masked in, ``dataset_id`` 0; per subsystem, the sufficient
-    statistics, returns ``R(d)``, EM weights ``R'(d)`` and ``log P(d; policy)``,
-    the last two over the steps taken before the episode terminated.
-    """
-    num_episodes = episodes.actions.shape[0]
-    phi = features(episodes.obs)  # [M, N, A, b]
-    # Per subsystem; the steps after termination are masked out (D11).
-    stats = jax.vmap(episode_stats, (2, 2, None), 1)(
-        phi, episodes.actions, episodes.alive
-    )
-    returns = discounted_returns(episodes.rewards, gamma)  # [M, A]
-    log_p = jax.vmap(trajectory_log_likelihood, (1, 0, 0), 1)(
-        stats, policy.k, policy.sigma
-    )
-    return Buffer(
-        stats=stats,
-        returns=returns,
-        em_weights=transform_returns(returns),
-        log_p_behaviour=log_p,
-        dataset_id=jnp.zeros(num_episodes, jnp.int32),
-        mask=jnp.ones(num_episodes, bool),
-    )
+#: R^3 is the loop with the :func:`r3_improver`; kept under its old name.
+R3 = Loop
 
 
 def _per_subsystem(tree):
@@ -248,29 +184,26 @@ def _per_subsystem(tree):
     return jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), tree)
 
 
-def make_r3(config: R3Config) -> R3:
-    """Build R^3's ``init``, ``update``, chunked ``run`` and whole ``train``."""
-    task, features = config.task, config.features
-    num_sub, num_feat = task.num_subsystems, config.num_features
-    m, n = config.episodes, config.steps
+def newest_dataset(buffer: Buffer) -> jax.Array:
+    """``D^L``'s mask ``[C]``: the filled slots of the latest dataset."""
+    newest = jnp.max(jnp.where(buffer.mask, buffer.dataset_id, -1))
+    return buffer.mask & (buffer.dataset_id == newest)
 
-    def init(key: jax.Array, hp: Hyperparams) -> TrainState:
-        key_policy, key_eval, key_run = jax.random.split(key, 3)
-        dtype = hp.init_sigma.dtype
-        low = jnp.broadcast_to(hp.init_k_low, (num_sub, num_feat))
-        high = jnp.broadcast_to(hp.init_k_high, (num_sub, num_feat))
-        k = jax.random.uniform(key_policy, (num_sub, num_feat), dtype, low, high)
-        sigma = jnp.broadcast_to(hp.init_sigma, (num_sub,))
-        return TrainState(
-            policy=GaussianPolicy(k, sigma),
-            buffer=empty_buffer(config.capacity, m, num_sub, num_feat, dtype),
-            iteration=jnp.zeros((), jnp.int32),
-            key=key_run,
-            eval_key=key_eval,
-        )
 
-    def choose_and_fit(buffer, k, sigma, fold_ids, hp, sub):
-        """Steps 3 and 4 for one subsystem (``sub`` holds its ``[C]`` leaves)."""
+def r3_improver(config: R3Config) -> Improver:
+    """AIW (Eq. (7)) with ``nu`` fixed or chosen by K-fold IWCV (Sec. 3.2).
+
+    Per subsystem: the importance weights ``w = P(d; theta_L) / P(d;
+    theta_l)`` of every buffered episode, the IWCV curve over
+    ``hp.nu_grid``, then ``nu = argmax`` (``hp.select_nu``, R^3) or
+    ``hp.nu`` (NIW, IW, any fixed AIW), and the refit on the buffer. With
+    ``hp.reuse`` false only ``D^L`` is used: plain RWR (Eq. (6)), whose
+    on-policy weights are all 1 so that ``nu`` does not matter.
+    The learner has no state of its own.
+    """
+
+    def choose_and_fit(use, k, sigma, fold_ids, hp, sub):
+        """Choose ``nu`` and refit for one subsystem (``sub``: its ``[C]`` leaves)."""
         stats, returns, em_weights, log_p_behaviour = sub
         log_w = trajectory_log_likelihood(stats, k, sigma) - log_p_behaviour
         scores = iwcv_scores_from_stats(
@@ -283,91 +216,37 @@ def make_r3(config: R3Config) -> R3:
             hp.nu_grid,
             num_folds=config.folds,
             normalizer=config.normalizer,
-            mask=buffer.mask,
+            mask=use,
             sigma_floor=hp.sigma_floor,
         )
         nu = jnp.where(hp.select_nu, select_nu(scores, hp.nu_grid), hp.nu)
         k_next, sigma_next = fit_from_stats(
-            stats, em_weights, log_w, nu, buffer.mask, hp.sigma_floor
+            stats, em_weights, log_w, nu, use, hp.sigma_floor
         )
-        ess = effective_sample_size(flattened_log_weights(log_w, nu), buffer.mask)
-        em_ess = effective_sample_size(
-            log_em_weights(em_weights, log_w, nu), buffer.mask
-        )
-        return k_next, sigma_next, nu, scores, ess, em_ess
+        ess = effective_sample_size(flattened_log_weights(log_w, nu), use)
+        em_ess = effective_sample_size(log_em_weights(em_weights, log_w, nu), use)
+        return (k_next, sigma_next), R3Info(nu, scores, ess, em_ess)
 
-    def update(state: TrainState, hp: Hyperparams) -> tuple[TrainState, Metrics]:
-        key, key_collect, key_folds = jax.random.split(state.key, 3)
-        policy = state.policy
+    def init(policy: GaussianPolicy, hp: Hyperparams):
+        return ()
 
-        # D^L and the Monte Carlo evaluation of theta_L run as one batch of
-        # rollouts, so the compiled program holds one copy of the task's step
-        # (the MJX arm compiles for many seconds per copy). The evaluation
-        # starts use the same keys at every iteration (common random numbers)
-        # and are drawn apart from D^L's, so XLA hoists them out of the loop.
-        def starts(keys):
-            return jax.vmap(episode_start, (0, None, None, None, None))(
-                keys, task, hp.task_params, n, policy.sigma.dtype
-            )
-
-        starts_collect = starts(jax.random.split(key_collect, m))
-        starts_eval = starts(jax.random.split(state.eval_key, config.eval_episodes))
-        first_states, noise = jax.tree.map(
-            lambda a, b: jnp.concatenate([a, b]), starts_collect, starts_eval
-        )
-        episodes = jax.vmap(rollout_from, (0, 0, None, None, None, None))(
-            first_states, noise, task, hp.task_params, policy, features
-        )
-        collected = jax.tree.map(lambda x: x[:m], episodes)
-        batch = summarise_dataset(collected, policy, features, hp.gamma)
-        batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))
-        evaluated = discounted_returns(episodes.rewards[m:], hp.gamma)  # [E, A]
-        evaluated_total = jnp.sum(evaluated, axis=1)  # [E]
-        num_eval, dtype = config.eval_episodes, evaluated.dtype
-        buffer = append(state.buffer, batch, state.iteration * m)
-
-        fold_ids = stratified_folds(key_folds, buffer.dataset_id, config.folds)
+    def improve(key, buffer: Buffer, policy: GaussianPolicy, learner, hp):
+        use = jnp.where(hp.reuse, buffer.mask, newest_dataset(buffer))
+        fold_ids = stratified_folds(key, buffer.dataset_id, config.folds)
         per_sub = _per_subsystem(
             (buffer.stats, buffer.returns, buffer.em_weights, buffer.log_p_behaviour)
         )
-        k_next, sigma_next, nu, scores, ess, em_ess = jax.vmap(
+        (k_next, sigma_next), info = jax.vmap(
             choose_and_fit, (None, 0, 0, None, None, 0)
-        )(buffer, policy.k, policy.sigma, fold_ids, hp, per_sub)
+        )(use, policy.k, policy.sigma, fold_ids, hp, per_sub)
+        return GaussianPolicy(k_next, sigma_next), learner, info
 
-        metrics = Metrics(
-            expected_return=jnp.mean(evaluated, axis=0),
-            sample_return=jnp.mean(batch.returns, axis=0),
-            nu=nu,
-            iwcv=scores,
-            ess=ess,
-            em_ess=em_ess,
-            k=policy.k,
-            sigma=policy.sigma,
-            expected_return_se=jnp.std(evaluated_total, ddof=min(1, num_eval - 1))
-            / jnp.sqrt(num_eval),
-            eval_steps=jnp.mean(jnp.sum(episodes.alive[m:], axis=1, dtype=dtype)),
-            eval_completed=jnp.mean(episodes.completed[m:].astype(dtype)),
-        )
-        next_state = TrainState(
-            policy=GaussianPolicy(k_next, sigma_next),
-            buffer=buffer,
-            iteration=state.iteration + 1,
-            key=key,
-            eval_key=state.eval_key,
-        )
-        return next_state, metrics
+    return Improver(init, improve)
 
-    def run(state: TrainState, hp: Hyperparams, num_iterations: int):
-        """``num_iterations`` updates in one ``lax.scan`` (a chunk of a run)."""
-        return jax.lax.scan(
-            lambda s, _: update(s, hp), state, None, length=num_iterations
-        )
 
-    def train(key: jax.Array, hp: Hyperparams) -> tuple[TrainState, Metrics]:
-        """The whole run of ``config.iterations`` iterations."""
-        return run(init(key, hp), hp, config.iterations)
-
-    return R3(init, update, run, train)
+def make_r3(config: R3Config) -> Loop:
+    """Build R^3's ``init``, ``update``, chunked ``run`` and whole ``train``."""
+    return make_loop(config, r3_improver(config))
 
 
 def make_train(config: R3Config) -> Callable[[jax.Array, Hyperparams], Any]:
@@ -379,8 +258,10 @@ __all__ = [
     "R3Config",
     "Hyperparams",
     "hyperparams",
+    "R3Info",
     "TrainState",
     "Metrics",
+    "r3_improver",
     "make_r3",
     "make_train",
     "record_dataset",

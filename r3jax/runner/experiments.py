@@ -323,7 +323,7 @@ def run_iterated_cell(config, task, task_params, episodes, report, mesh):
     learned = {"final_k": state.policy.k, "final_sigma": state.policy.sigma}
     arrays = {
         name: value[:, : config.trials]
-        for name, value in to_host({**metrics._asdict(), **learned}).items()
+        for name, value in to_host({**metrics.arrays(), **learned}).items()
     }
     return CellResult(arrays, compile_s, run_s)
 

@@ -17,9 +17,9 @@ same StableHLO that tracing produces.
 """
 
 import hashlib
+import importlib
 import json
 import os
-import tempfile
 import warnings
 from collections.abc import Callable
 from functools import cache
@@ -29,11 +29,7 @@ from typing import Any
 
 import jax
 
-from r3jax.core.policy import GaussianPolicy
-from r3jax.core.stats import EpisodeStats
-from r3jax.learn.buffer import Buffer
-from r3jax.learn.r3 import Hyperparams, Metrics, TrainState
-from r3jax.tasks.plate import PlateParams
+from r3jax.runner.store import atomic_write
 
 _directory: Path | None = None
 _REGISTERED: set[type] = set()
@@ -45,13 +41,41 @@ def enable(directory: str | os.PathLike | None) -> None:
     _directory = None if directory is None else Path(directory)
 
 
-def _register(*types_: type) -> None:
+def _namedtuple_types(treedef) -> set[type]:
+    """Every ``NamedTuple`` class among the nodes of a pytree structure."""
+    data = treedef.node_data()
+    cls = data[0] if data else None
+    found = {cls} if cls is not None and hasattr(cls, "_fields") else set()
+    for child in treedef.children():
+        found |= _namedtuple_types(child)
+    return found
+
+
+def _type_name(cls: type) -> str:
+    return f"{cls.__module__}:{cls.__qualname__}"
+
+
+def _register(types_) -> None:
+    """Let ``jax.export`` (de)serialise these ``NamedTuple`` classes by name.
+
+    The serialised name is the class's import path, so a program stored by
+    one process can name, and another import, every type in its signature:
+    r3jax's own records and those of a user's task or improver alike.
+    """
     for cls in types_:
         if cls not in _REGISTERED:
             jax.export.register_namedtuple_serialization(
-                cls, serialized_name=f"r3jax.{cls.__qualname__}"
+                cls, serialized_name=_type_name(cls)
             )
             _REGISTERED.add(cls)
+
+
+def _import_type(name: str) -> type:
+    module, _, qualname = name.partition(":")
+    obj = importlib.import_module(module)
+    for part in qualname.split("."):
+        obj = getattr(obj, part)
+    return obj
 
 
 @cache
@@ -117,31 +141,25 @@ def lower(
     if _directory is None or jax.process_count() > 1 or has_keys:
         return jitted.lower(*args)
     try:
-        _register(
-            TrainState,
-            Metrics,
-            GaussianPolicy,
-            Buffer,
-            EpisodeStats,
-            Hyperparams,
-            PlateParams,
-        )
-        if identity.get("task") == "wam":
-            from r3jax.tasks.wam import WamParams
-
-            _register(WamParams)
         path = _directory / f"{_key(identity, args, out_shardings)}.jaxexport"
-        if path.exists():
+        types_path = path.with_suffix(".types.json")
+        if path.exists() and types_path.exists():
+            names = json.loads(types_path.read_text())
+            _register(_import_type(name) for name in names)
             exported = jax.export.deserialize(bytearray(path.read_bytes()))
             # The exported module carries its own output shardings.
             return jax.jit(exported.call).lower(*args)
         exported = jax.export.export(jitted)(*args)
+        types_ = _namedtuple_types(exported.in_tree) | _namedtuple_types(
+            exported.out_tree
+        )
+        _register(types_)
         data = exported.serialize()
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
+        # The type list first: a program without its list is never loaded.
+        names = sorted(_type_name(cls) for cls in types_)
+        atomic_write(types_path, lambda f: f.write(json.dumps(names).encode()))
+        atomic_write(path, lambda f: f.write(data))
         return jax.jit(exported.call).lower(*args)
     except Exception as error:  # noqa: BLE001  (any failure: trace as usual)
         warnings.warn(

@@ -35,13 +35,13 @@ def train_trials():
 def test_shapes_and_finiteness(train_jit):
     state, metrics = train_jit(jax.random.key(0), HP)
     assert metrics.expected_return.shape == (3, 1)
-    assert metrics.iwcv.shape == (3, 1, 11)
+    assert metrics.info.iwcv.shape == (3, 1, 11)
     assert metrics.k.shape == (3, 1, 2) and metrics.sigma.shape == (3, 1)
     for leaf in jax.tree.leaves(metrics):
         assert np.all(np.isfinite(leaf))
     assert int(state.buffer.mask.sum()) == 15
     np.testing.assert_array_equal(state.buffer.dataset_id, np.repeat(np.arange(3), 5))
-    assert np.all(np.isin(np.asarray(metrics.nu), HP.nu_grid))
+    assert np.all(np.isin(np.asarray(metrics.info.nu), HP.nu_grid))
 
 
 def test_same_key_same_result(train_jit):
@@ -85,7 +85,7 @@ def test_chunked_run_equals_whole_run(train_jit):
 
 def test_fixed_nu_scenarios_report_their_nu(train_jit):
     metrics = train_jit(jax.random.key(0), hyperparams(SMALL.task, nu=0.4))[1]
-    np.testing.assert_allclose(metrics.nu, 0.4)
+    np.testing.assert_allclose(metrics.info.nu, 0.4)
 
 
 def test_first_iteration_is_common_to_all_scenarios(train_jit):

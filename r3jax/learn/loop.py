@@ -1,0 +1,274 @@
+"""The generic sample-reuse loop; a learner plugs in as an :class:`Improver`.
+
+Each iteration ``L = 1, 2, ...`` (Sec. 2.4-2.5):
+
+1. collect ``D^L``: ``M`` episodes of ``N`` steps with the current policy
+   ``theta_L``, and record each episode's sufficient statistics, returns
+   ``R(d)``, EM weights ``R'(d)`` (Eq. (9)) and ``log P(d; theta_L)``, all
+   over the steps taken before the episode terminated;
+2. append them to the buffer that holds ``D^1, ..., D^L``;
+3. estimate ``J(theta_L)`` by Monte Carlo, with one evaluation key per trial
+   (common random numbers across iterations, scenarios and sweep points);
+4. let the learner improve: ``theta_{L+1} = improve(key, buffer, theta_L,
+   ...)``. R^3 (AIW + IWCV, :mod:`r3jax.learn.r3`) and plain RWR are
+   improvers; so is anything a user writes with the same shape.
+
+Static configuration (shapes and loop lengths: the ``config``) is separate
+from traced hyper-parameters (``hp``: a pytree of arrays), so one compiled
+program serves ``jax.vmap`` over trials, scenarios and sweep points.
+
+Writing an improver::
+
+    def init(policy, hp):                      # -> learner state (any pytree)
+        return ()                              # e.g. an optax optimiser state
+    def improve(key, buffer, policy, state, hp):
+        ...                                    # read buffer.stats, .returns,
+        return new_policy, state, info         # .em_weights, .log_p_behaviour
+    loop = make_loop(config, Improver(init, improve))
+    state, metrics = jax.jit(loop.train)(key, hp)
+
+``info`` is any pytree of arrays (a ``NamedTuple`` reads best): the loop
+stacks it over iterations into ``Metrics.info``. ``hp`` must carry the loop's
+own fields (``gamma``, ``init_k_low``, ``init_k_high``, ``init_sigma``,
+``task_params``; :class:`r3jax.learn.r3.Hyperparams` has them).
+"""
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from r3jax.core.policy import GaussianPolicy
+from r3jax.core.returns import discounted_returns, transform_returns
+from r3jax.core.stats import episode_stats, trajectory_log_likelihood
+from r3jax.learn.buffer import Buffer, append, empty_buffer
+from r3jax.learn.rollout import Episodes, collect, episode_start, rollout_from
+from r3jax.tasks.base import Task
+
+Features = Callable[[jax.Array], jax.Array]
+
+
+class Improver(NamedTuple):
+    """A learner's part of the loop, as two pure functions.
+
+    Attributes:
+      init: ``init(policy, hp) -> learner_state``, called once with
+        ``theta_1``.
+      improve: ``improve(key, buffer, policy, learner_state, hp) -> (policy,
+        learner_state, info)``: ``theta_{L+1}`` from the buffer holding
+        ``D^1..D^L`` (``buffer.mask`` marks the filled slots,
+        ``buffer.dataset_id`` the iteration that collected each).
+    """
+
+    init: Callable[[GaussianPolicy, Any], Any]
+    improve: Callable[
+        [jax.Array, Buffer, GaussianPolicy, Any, Any],
+        tuple[GaussianPolicy, Any, Any],
+    ]
+
+
+class TrainState(NamedTuple):
+    policy: GaussianPolicy  # theta_L
+    learner: Any  # the improver's state
+    buffer: Buffer  # D^1, ..., D^{L-1}
+    iteration: jax.Array  # L - 1, counting from 0
+    key: jax.Array
+    eval_key: jax.Array  # fixed for the whole run: common random numbers
+
+
+class Metrics(NamedTuple):
+    """What one iteration reports; the loop stacks them to ``[L, ...]``."""
+
+    expected_return: jax.Array  # [A] Monte Carlo J(theta_L), untransformed
+    expected_return_se: jax.Array  # [] Monte Carlo s.e. of J summed over subsystems
+    sample_return: jax.Array  # [A] mean R(d) over the M episodes of D^L
+    eval_steps: jax.Array  # [] mean decisions per evaluation episode (N if none end)
+    eval_completed: jax.Array  # [] fraction of evaluation episodes that never ended
+    k: jax.Array  # [A, b] gains of theta_L
+    sigma: jax.Array  # [A] sigma of theta_L
+    info: Any  # the improver's report on the update theta_L -> theta_{L+1}
+
+    def arrays(self) -> dict[str, Any]:
+        """Every field by name, the improver's ``info`` fields flattened in."""
+        out = self._asdict()
+        info = out.pop("info")
+        if hasattr(info, "_asdict"):
+            out.update(info._asdict())
+        elif info is not None and info != ():
+            out["info"] = info
+        return out
+
+
+class Loop(NamedTuple):
+    """A learner as pure functions over :class:`TrainState`."""
+
+    init: Callable[[jax.Array, Any], TrainState]
+    update: Callable[[TrainState, Any], tuple[TrainState, Metrics]]
+    run: Callable[[TrainState, Any, int], tuple[TrainState, Metrics]]
+    train: Callable[[jax.Array, Any], tuple[TrainState, Metrics]]
+
+
+def record_dataset(
+    key: jax.Array,
+    task: Task,
+    task_params: Any,
+    policy: GaussianPolicy,
+    features: Features,
+    num_episodes: int,
+    num_steps: int,
+    gamma: jax.Array,
+) -> Buffer:
+    """Collect a dataset ``D`` of ``M`` episodes with ``policy`` and summarise it
+    (:func:`summarise_dataset`)."""
+    episodes = collect(
+        key, task, task_params, policy, features, num_episodes, num_steps
+    )
+    return summarise_dataset(episodes, policy, features, gamma)
+
+
+def summarise_dataset(
+    episodes: Episodes,
+    policy: GaussianPolicy,
+    features: Features,
+    gamma: jax.Array,
+) -> Buffer:
+    """A :class:`Buffer` of the ``M`` recorded ``episodes`` of ``policy``.
+
+    All slots masked in, ``dataset_id`` 0; per subsystem, the sufficient
+    statistics, returns ``R(d)``, EM weights ``R'(d)`` and ``log P(d; policy)``,
+    the last two over the steps taken before the episode terminated.
+    """
+    num_episodes = episodes.actions.shape[0]
+    phi = features(episodes.obs)  # [M, N, A, b]
+    # Per subsystem; the steps after termination are masked out (D11).
+    stats = jax.vmap(episode_stats, (2, 2, None), 1)(
+        phi, episodes.actions, episodes.alive
+    )
+    returns = discounted_returns(episodes.rewards, gamma)  # [M, A]
+    log_p = jax.vmap(trajectory_log_likelihood, (1, 0, 0), 1)(
+        stats, policy.k, policy.sigma
+    )
+    return Buffer(
+        stats=stats,
+        returns=returns,
+        em_weights=transform_returns(returns),
+        log_p_behaviour=log_p,
+        dataset_id=jnp.zeros(num_episodes, jnp.int32),
+        mask=jnp.ones(num_episodes, bool),
+    )
+
+
+def num_features(config) -> int:
+    """``b``: the size of ``config.features`` of the task's observation."""
+    task = config.task
+    probe = jnp.zeros((task.num_subsystems, task.obs_dim))
+    return jax.eval_shape(config.features, probe).shape[-1]
+
+
+def make_loop(config, improver: Improver) -> Loop:
+    """The loop's ``init``, ``update``, chunked ``run`` and whole ``train``.
+
+    Args:
+      config: static configuration with ``task``, ``features``,
+        ``iterations``, ``episodes`` (``M``), ``steps`` (``N``) and
+        ``eval_episodes`` (:class:`r3jax.learn.r3.R3Config` has them).
+      improver: the learner's part (:class:`Improver`).
+    """
+    task, features = config.task, config.features
+    num_sub, num_feat = task.num_subsystems, num_features(config)
+    m, n = config.episodes, config.steps
+    capacity = config.iterations * m
+
+    def init(key: jax.Array, hp) -> TrainState:
+        key_policy, key_eval, key_run = jax.random.split(key, 3)
+        dtype = hp.init_sigma.dtype
+        low = jnp.broadcast_to(hp.init_k_low, (num_sub, num_feat))
+        high = jnp.broadcast_to(hp.init_k_high, (num_sub, num_feat))
+        k = jax.random.uniform(key_policy, (num_sub, num_feat), dtype, low, high)
+        policy = GaussianPolicy(k, jnp.broadcast_to(hp.init_sigma, (num_sub,)))
+        return TrainState(
+            policy=policy,
+            learner=improver.init(policy, hp),
+            buffer=empty_buffer(capacity, m, num_sub, num_feat, dtype),
+            iteration=jnp.zeros((), jnp.int32),
+            key=key_run,
+            eval_key=key_eval,
+        )
+
+    def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
+        key, key_collect, key_improve = jax.random.split(state.key, 3)
+        policy = state.policy
+
+        # D^L and the Monte Carlo evaluation of theta_L run as one batch of
+        # rollouts, so the compiled program holds one copy of the task's step
+        # (the MJX arm compiles for many seconds per copy). The evaluation
+        # starts use the same keys at every iteration (common random numbers)
+        # and are drawn apart from D^L's, so XLA hoists them out of the loop.
+        def starts(keys):
+            return jax.vmap(episode_start, (0, None, None, None, None))(
+                keys, task, hp.task_params, n, policy.sigma.dtype
+            )
+
+        starts_collect = starts(jax.random.split(key_collect, m))
+        starts_eval = starts(jax.random.split(state.eval_key, config.eval_episodes))
+        first_states, noise = jax.tree.map(
+            lambda a, b: jnp.concatenate([a, b]), starts_collect, starts_eval
+        )
+        episodes = jax.vmap(rollout_from, (0, 0, None, None, None, None))(
+            first_states, noise, task, hp.task_params, policy, features
+        )
+        collected = jax.tree.map(lambda x: x[:m], episodes)
+        batch = summarise_dataset(collected, policy, features, hp.gamma)
+        batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))
+        buffer = append(state.buffer, batch, state.iteration * m)
+
+        evaluated = discounted_returns(episodes.rewards[m:], hp.gamma)  # [E, A]
+        num_eval, dtype = config.eval_episodes, evaluated.dtype
+        total = jnp.sum(evaluated, axis=1)  # [E]
+        policy_next, learner, info = improver.improve(
+            key_improve, buffer, policy, state.learner, hp
+        )
+        metrics = Metrics(
+            expected_return=jnp.mean(evaluated, axis=0),
+            expected_return_se=jnp.std(total, ddof=min(1, num_eval - 1))
+            / jnp.sqrt(num_eval),
+            sample_return=jnp.mean(batch.returns, axis=0),
+            eval_steps=jnp.mean(jnp.sum(episodes.alive[m:], axis=1, dtype=dtype)),
+            eval_completed=jnp.mean(episodes.completed[m:].astype(dtype)),
+            k=policy.k,
+            sigma=policy.sigma,
+            info=info,
+        )
+        next_state = TrainState(
+            policy=policy_next,
+            learner=learner,
+            buffer=buffer,
+            iteration=state.iteration + 1,
+            key=key,
+            eval_key=state.eval_key,
+        )
+        return next_state, metrics
+
+    def run(state: TrainState, hp, num_iterations: int):
+        """``num_iterations`` updates in one ``lax.scan`` (a chunk of a run)."""
+        return jax.lax.scan(
+            lambda s, _: update(s, hp), state, None, length=num_iterations
+        )
+
+    def train(key: jax.Array, hp) -> tuple[TrainState, Metrics]:
+        """The whole run of ``config.iterations`` iterations."""
+        return run(init(key, hp), hp, config.iterations)
+
+    return Loop(init, update, run, train)
+
+
+__all__ = [
+    "Improver",
+    "Loop",
+    "Metrics",
+    "TrainState",
+    "make_loop",
+    "record_dataset",
+    "summarise_dataset",
+]

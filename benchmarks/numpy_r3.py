@@ -154,10 +154,9 @@ def prepare_inputs(config: Any, episodes: int, keys: Any = None) -> RandomInputs
     from r3jax.core.iwcv import stratified_folds
     from r3jax.runner.experiments import (
         make_task,
-        r3_config,
-        scenario_hyperparams,
         trial_keys,
     )
+    from r3jax.runner.kinds.iterated import r3_config, scenario_hyperparams
 
     task, task_params = make_task(config)
     hp = jax.tree.map(lambda x: x[0], scenario_hyperparams(config, task, task_params))

@@ -64,12 +64,11 @@ from r3jax.runner.cli import enable_compilation_cache
 from r3jax.runner.config import load
 from r3jax.runner.experiments import (
     make_task,
-    r3_config,
-    scenario_hyperparams,
     sharded_trial_keys,
     trial_keys,
     with_key_data,
 )
+from r3jax.runner.kinds.iterated import r3_config, scenario_hyperparams
 from r3jax.runner.parallel import place, trial_mesh
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -92,7 +91,7 @@ def overrides(args) -> tuple[str, ...]:
 def cell_program(config, episodes: int):
     """The runner's program for one cell and its arguments ``(keys, hp)``.
 
-    Built, like ``r3jax.runner.experiments.run_iterated_cell`` on one device,
+    Built, like ``r3jax.runner.kinds.iterated.run_cell`` on one device,
     in the current x64 mode.
     """
     task, task_params = make_task(config)

@@ -40,7 +40,8 @@ import numpy as np
 
 from r3jax.learn.r3 import R3Config, make_r3
 from r3jax.runner.config import load
-from r3jax.runner.experiments import make_task, scenario_hyperparams, trial_keys
+from r3jax.runner.experiments import make_task, trial_keys
+from r3jax.runner.kinds.iterated import scenario_hyperparams
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402

@@ -3,6 +3,8 @@
 # trial by 5-fold IWCV from the grid). The paper does not give its M grid.
 # theta_L, theta_{L-1} as in Fig. 4.
 experiment: fig5
+kind: one_step
+task: plate
 seed: 0
 trials: 20
 episodes: [5, 10, 20, 30, 40, 50]   # M, one compiled cell each
@@ -19,6 +21,6 @@ sigma_floor: 0.001
 target_k: [0.5, 0.5]
 target_sigma: 0.2
 perturbation: 0.2
-task:                      # P_1, not stated in the paper: x ~ U[-0.5, 0.5], at rest
+task_params:               # P_1, not stated in the paper: x ~ U[-0.5, 0.5], at rest
   init_low: [-0.5, 0.0]
   init_high: [0.5, 0.0]

@@ -3,6 +3,8 @@
 # iteration (R3). Every iteration reuses all earlier episodes. The three
 # scenarios of a trial share its initial policy, initial states and noise.
 experiment: fig6
+kind: iterated
+task: plate
 seed: 0
 trials: 20
 episodes: [5, 20]          # M, one compiled cell each
@@ -19,6 +21,6 @@ eval_episodes: 300         # Monte Carlo episodes per J(theta_L), common random 
 sigma_floor: 0.001
 init_k: [0.0, 0.1]         # random initial policy: k ~ U[0, 0.1]^2 (as in Sec. 4)
 init_sigma: 0.2
-task:                      # P_1, not stated in the paper: x ~ U[-0.5, 0.5], at rest
+task_params:               # P_1, not stated in the paper: x ~ U[-0.5, 0.5], at rest
   init_low: [-0.5, 0.0]
   init_high: [0.5, 0.0]

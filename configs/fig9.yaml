@@ -5,6 +5,8 @@
 # (IW), or chosen by 5-fold IWCV from {0, 0.2, ..., 1} at every iteration (R3).
 # The model and its choices are documented in r3jax/tasks/wam.py.
 experiment: fig9
+kind: iterated
+task: wam
 seed: 0
 trials: 10
 episodes: [5]              # M = 5 episodes per iteration

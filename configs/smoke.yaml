@@ -1,5 +1,7 @@
 # A tiny Fig. 6-style sweep that finishes in seconds: for trying the runner.
-experiment: fig6
+experiment: smoke
+kind: iterated
+task: plate
 trials: 3
 episodes: [5]
 steps: 10

@@ -10,6 +10,12 @@ Search", ECML PKDD 2009. The public API:
   use, since it loads MuJoCo and MJX);
 * the learning loop: :class:`R3Config`, :func:`hyperparams`, :func:`make_r3`
   and :func:`make_train`.
+
+For writing a task or an improver, the submodules are the namespace:
+:mod:`r3jax.tasks` (the protocol, ``make``, ``register``), :mod:`r3jax.learn`
+(``make_loop``, ``Improver``, ``Buffer``, ``r3_improver``) and
+:mod:`r3jax.core` (``fit_from_stats``, ``iwcv_scores_from_stats``,
+``select_nu``, ``episode_stats``, ...).
 """
 
 from r3jax._xla import (
@@ -23,6 +29,7 @@ quiet_cpu_cache_warnings()
 ensure_cpu_flags()
 prefer_fast_cpu_compiles()
 
+from r3jax import core, learn, tasks  # noqa: E402
 from r3jax.core.aiw import aiw_fit  # noqa: E402
 from r3jax.core.iwcv import iwcv_scores, stratified_folds  # noqa: E402
 from r3jax.core.policy import GaussianPolicy  # noqa: E402
@@ -31,6 +38,9 @@ from r3jax.learn.rollout import expected_return  # noqa: E402
 from r3jax.tasks.plate import Plate  # noqa: E402
 
 __all__ = [
+    "core",
+    "learn",
+    "tasks",
     "aiw_fit",
     "stratified_folds",
     "iwcv_scores",

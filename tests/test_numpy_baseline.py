@@ -23,10 +23,9 @@ from r3jax.learn.r3 import make_r3
 from r3jax.runner.config import load
 from r3jax.runner.experiments import (
     make_task,
-    r3_config,
-    scenario_hyperparams,
     trial_keys,
 )
+from r3jax.runner.kinds.iterated import r3_config, scenario_hyperparams
 
 CONFIG = load(
     Path(__file__).resolve().parent.parent / "configs" / "fig6.yaml",

@@ -1,1 +1,49 @@
-"""The R^3 learning loop: rollouts, the sample-reuse buffer, and ``make_train``."""
+"""The learning loop: rollouts, the sample-reuse buffer, and the improvers.
+
+:func:`make_loop` runs any :class:`Improver` (collection, buffer and Monte
+Carlo evaluation are shared); :func:`r3_improver` is R^3's (AIW + IWCV, and
+plain RWR with ``reuse`` off), and :func:`make_r3` / :func:`make_train` build
+its loop. See :mod:`r3jax.learn.loop` for how to write an improver.
+"""
+
+from r3jax.learn.buffer import Buffer
+from r3jax.learn.loop import (
+    Improver,
+    Loop,
+    Metrics,
+    TrainState,
+    make_loop,
+    record_dataset,
+    summarise_dataset,
+)
+from r3jax.learn.r3 import (
+    Hyperparams,
+    R3Config,
+    R3Info,
+    hyperparams,
+    make_r3,
+    make_train,
+    r3_improver,
+)
+from r3jax.learn.rollout import Episodes, collect, expected_return
+
+__all__ = [
+    "Buffer",
+    "Episodes",
+    "Hyperparams",
+    "Improver",
+    "Loop",
+    "Metrics",
+    "R3Config",
+    "R3Info",
+    "TrainState",
+    "collect",
+    "expected_return",
+    "hyperparams",
+    "make_loop",
+    "make_r3",
+    "make_train",
+    "r3_improver",
+    "record_dataset",
+    "summarise_dataset",
+]

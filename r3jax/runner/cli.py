@@ -107,6 +107,7 @@ def run(args) -> int:
     # distributed runtime and the number of CPU devices are all read then.
     import r3jax  # noqa: F401
     from r3jax.runner import experiments, parallel, plots, summary
+    from r3jax.runner.kinds import kind_of
 
     num_processes = parallel.initialize_distributed(
         args.coordinator, args.num_processes, args.process_id, args.distributed
@@ -118,15 +119,17 @@ def run(args) -> int:
         if writer and not args.quiet:
             print(f"[{time.perf_counter() - start:6.1f} s] {message}", flush=True)
 
-    # Building the task and the mesh can still reject the config, so both
-    # happen before the run directory is touched.
-    task, task_params = experiments.make_task(config, args.config)
+    # Building the task, the sweep points and the mesh can still reject the
+    # config, so all happen before the run directory is touched.
+    task, _ = experiments.make_task(config, args.config)
+    kind_of(config).check(config, task, args.config)
+    points = experiments.make_points(config, task, args.config)
     try:
         mesh = parallel.trial_mesh(config.devices)
     except ValueError as error:
         raise ConfigError(args.config, "devices", str(error)) from None
     cache = enable_compilation_cache(args.cache_dir)
-    out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
+    out = Path(args.out) if args.out else Path("runs") / config.experiment
     directory = RunDirectory(out, resolved, force=args.force) if writer else None
     processes = parallel.process_count()
     report(
@@ -149,7 +152,7 @@ def run(args) -> int:
     def run_one(m):
         name = experiments.cell_name(m)
         arrays, compile_s, run_s = experiments.run_cell(
-            config, task, task_params, m, report, mesh
+            config, task, points, m, report, mesh
         )
         if writer:
             directory.save_cell(name, arrays, compile_s, run_s)
@@ -169,7 +172,7 @@ def run(args) -> int:
     if not writer:
         return 0
 
-    result = summary.summarise(config, cells)
+    result = summary.summarise(config, task, cells, points)
     result["trials"] = config.trials
     result["timing"] = {
         "cells": timings,
@@ -178,11 +181,14 @@ def run(args) -> int:
         "process_seconds": time.perf_counter() - start,
     }
     pngs = directory.finish(
-        cells, result, lambda path: plots.plot(result, path, config.trials)
+        cells,
+        result,
+        lambda path: plots.plot(config, result, path),
+        summary.curves_csv(config, cells, points),
     )
     report(
-        f"wrote {out / 'summary.json'}, {out / 'arrays.npz'} and "
-        f"{', '.join(p.name for p in pngs)}"
+        f"wrote {out / 'summary.json'}, {out / 'arrays.npz'}, "
+        f"{out / 'curves.csv'} and {', '.join(p.name for p in pngs)}"
     )
     print(summary.table(result))
     return 0

@@ -3,14 +3,21 @@
 Every key a config file may hold is a field below, with the type it must have
 and a default. Unknown keys, wrong types and out-of-range values raise
 :class:`ConfigError`, whose message names the file and the key. The keys that
-the paper leaves open (DESIGN-NOTES item 9) are documented at their fields.
+the paper leaves open (``docs/design.md``, D9) are documented at their fields.
 
-Two kinds of experiment:
+A config names its experiment *kind* and its *task* separately:
 
-* one-step (``fig4``, ``fig5``; :class:`OneStepConfig`): a fixed target policy
-  ``theta_L`` and one dataset ``D^{L-1}`` from a perturbed policy ``theta_{L-1}``;
-* iterated (``fig6``, ``fig9``; :class:`IteratedConfig`): whole R^3 runs in
-  several scenarios (NIW, IW, R3, or any fixed ``nu=<value>``).
+* ``kind: one_step`` (:class:`OneStepConfig`; the protocol of Figs. 4 and 5):
+  a fixed target policy ``theta_L`` and one dataset ``D^{L-1}`` from a
+  perturbed policy ``theta_{L-1}``;
+* ``kind: iterated`` (:class:`IteratedConfig`; Figs. 6 and 9): whole learning
+  runs in several scenarios (NIW, IW, R3, RWR, AIW, or any ``nu=<value>``);
+* ``task: plate | wam | package.module:Name`` (:mod:`r3jax.tasks`), with
+  ``task_params:`` overriding the task's parameters by field name.
+
+``experiment`` is a free name: the run directory's default name, the plots'
+titles and ``summary.json["experiment"]``. A ``sweep:`` block varies traced
+keys inside one compiled program (:mod:`r3jax.runner.sweep`).
 """
 
 import dataclasses
@@ -29,42 +36,56 @@ class ConfigError(ValueError):
     """A bad config: the message names the file and the offending key."""
 
     def __init__(self, source: str, key: str | None, message: str):
-        self.source, self.key = source, key
+        self.source, self.key, self.message = source, key, message
         where = f"{source}: key '{key}'" if key else source
         super().__init__(f"{where}: {message}")
 
 
 TENTH_GRID = tuple(round(0.1 * i, 1) for i in range(11))
+SWEEP_MODES = ("grid", "zip")
 
 
 @dataclass(frozen=True)
 class BaseConfig:
-    """Keys shared by every experiment.
+    """Keys shared by every experiment kind.
 
     Attributes:
-      experiment: ``fig4``, ``fig5``, ``fig6`` or ``fig9``.
+      kind: ``one_step`` or ``iterated`` (required).
+      experiment: a free name for the run (default: the config file's name).
+      task: ``plate`` (Sec. 3.3), ``wam`` (Sec. 4) or ``package.module:Name``,
+        any object (or class, instantiated without arguments) that follows
+        the task protocol of :mod:`r3jax.tasks.base`; see :mod:`r3jax.tasks`.
+      task_params: overrides of the task's parameters, by field name (for the
+        plate: ``init_low``/``init_high`` bound the initial state ``(x, xdot)``).
       seed: root of every random number of the run; the same config and seed
         reproduce identical arrays.
       trials: independent repetitions (the paper uses 20, or 10 for Fig. 9).
-      episodes: the values of ``M`` to sweep; each is one compiled cell.
+      episodes: the values of ``M`` to run; each is one compiled cell.
       steps: ``N``, steps per episode.
       gamma: discount factor.
       folds: ``K`` of the K-fold IWCV; must divide every ``M``.
       nu_grid: IWCV candidates for ``nu``, each in [0, 1].
       normalizer: IWCV normaliser ``stable`` (the paper's), ``ordinary`` or
         ``pooled``. ``stable`` degenerates with one validation episode per
-        fold (DESIGN-NOTES item 2), so the shipped configs use ``pooled``.
+        fold (``docs/design.md``, D2), so the shipped configs use ``pooled``.
       eval_episodes: Monte Carlo episodes per estimate of the true expected
         return ``J(theta)`` (common random numbers across candidates).
       sigma_floor: lower bound on every learned ``sigma``.
-      task: overrides of the task's parameters, by field name (for the plate:
-        ``init_low``/``init_high`` bound the initial state ``(x, xdot)``).
+      sweep: traced keys to vary, each mapped to a list of values: any key of
+        :data:`r3jax.runner.sweep.TRACED` for the kind, or
+        ``task_params.<name>``. All points of a cell run in one program.
+      sweep_mode: ``grid`` (every combination, the default) or ``zip``
+        (the lists side by side; equal lengths).
+      max_sweep_points: refuse sweeps of more points than this.
       devices: shard the trial axis over this many devices; ``auto`` (the
         default) uses every accelerator, or one CPU device per core (at
         most one per trial) on a CPU-only machine (see :mod:`r3jax.runner.parallel`).
     """
 
-    experiment: str
+    kind: str
+    experiment: str = "experiment"
+    task: str = "plate"
+    task_params: dict[str, Any] = field(default_factory=dict)
     seed: int = 0
     trials: int = 20
     episodes: tuple[int, ...] = (5, 20)
@@ -75,20 +96,20 @@ class BaseConfig:
     normalizer: str = "pooled"
     eval_episodes: int = 300
     sigma_floor: float = 1e-3
-    task: dict[str, Any] = field(default_factory=dict)
+    sweep: dict[str, Any] = field(default_factory=dict)
+    sweep_mode: str = "grid"
+    max_sweep_points: int = 10_000
     devices: int | str = "auto"
-
-    @property
-    def task_name(self) -> str:
-        return "wam" if self.experiment == "fig9" else "plate"
 
 
 @dataclass(frozen=True)
 class OneStepConfig(BaseConfig):
-    """Figs. 4 and 5: AIW(nu) fitted once, from ``D^{L-1}`` alone (Sec. 3.3).
+    """``kind: one_step`` (Figs. 4 and 5): AIW(nu) fitted once, from
+    ``D^{L-1}`` alone (Sec. 3.3). Needs a task with one subsystem.
 
     Attributes:
-      target_k: gains ``k_L`` of the fixed target policy ``theta_L``.
+      target_k: gains ``k_L`` of the fixed target policy ``theta_L`` (one per
+        feature of the task's state).
       target_sigma: its ``sigma_L`` (shared by ``theta_{L-1}``).
       perturbation: ``k_{L-1} = k_L - beta`` with ``beta ~ U[0, perturbation]``
         elementwise.
@@ -99,14 +120,22 @@ class OneStepConfig(BaseConfig):
     perturbation: float = 0.2
 
 
+#: The scenarios of ``kind: iterated`` with a fixed meaning.
+FIXED_SCENARIOS = ("NIW", "IW", "R3", "RWR", "AIW")
+
+
 @dataclass(frozen=True)
 class IteratedConfig(BaseConfig):
-    """Figs. 6 and 9: whole R^3 runs in several scenarios.
+    """``kind: iterated`` (Figs. 6 and 9): whole learning runs in several
+    scenarios, all sharing each trial's keys.
 
     Attributes:
-      iterations: RWR iterations per run (not stated in the paper).
-      scenarios: ``NIW`` (nu = 0), ``IW`` (nu = 1), ``R3`` (nu by IWCV), or
-        ``nu=<value>`` for any fixed flattening.
+      iterations: iterations per run (not stated in the paper).
+      scenarios: ``NIW`` (nu = 0), ``IW`` (nu = 1), ``R3`` (nu by IWCV),
+        ``RWR`` (plain RWR on the newest dataset only: no sample reuse),
+        ``AIW`` (the fixed ``nu`` of the ``nu`` key, so that a sweep can vary
+        it), or ``nu=<value>`` for any other fixed flattening.
+      nu: the flattening parameter of the ``AIW`` scenario.
       init_k: the initial gains are ``k ~ U[init_k[0], init_k[1]]`` elementwise
         (the paper's Sec. 4 draws U[0, 0.1]; Sec. 3.3 does not say, and we
         use the same range for the plate).
@@ -117,27 +146,27 @@ class IteratedConfig(BaseConfig):
 
     iterations: int = 30
     scenarios: tuple[str, ...] = ("NIW", "IW", "R3")
+    nu: float = 0.5
     init_k: tuple[float, ...] = (0.0, 0.1)
     init_sigma: float = 0.2
     chunk: int = 0
 
 
-CONFIG_CLASSES = {
-    "fig4": OneStepConfig,
-    "fig5": OneStepConfig,
-    "fig6": IteratedConfig,
-    "fig9": IteratedConfig,
-}
+CONFIG_CLASSES = {"one_step": OneStepConfig, "iterated": IteratedConfig}
+KINDS = tuple(CONFIG_CLASSES)
 
 
-EXPERIMENTS = tuple(CONFIG_CLASSES)
+def scenario_nu(name: str, config: IteratedConfig | None = None) -> float | None:
+    """The fixed ``nu`` of a scenario name, or ``None`` for IWCV (``R3``).
 
-
-def scenario_nu(name: str) -> float | None:
-    """The fixed ``nu`` of a scenario name, or ``None`` for IWCV (``R3``)."""
-    fixed = {"NIW": 0.0, "IW": 1.0, "R3": None}
+    ``RWR`` fits on-policy data only, where every ``nu`` gives the same fit;
+    it reports 0. ``AIW`` takes ``config.nu``.
+    """
+    fixed = {"NIW": 0.0, "IW": 1.0, "R3": None, "RWR": 0.0}
     if name in fixed:
         return fixed[name]
+    if name == "AIW":
+        return IteratedConfig.nu if config is None else config.nu
     if name.startswith("nu="):
         return float(name[3:])
     raise ValueError(name)
@@ -226,8 +255,17 @@ def _validate(config: BaseConfig, source: str) -> None:
             fail("target_sigma", f"must be positive, got {config.target_sigma}")
         if config.perturbation < 0:
             fail("perturbation", f"must be non-negative, got {config.perturbation}")
-    if config.experiment == "fig9" and len(config.episodes) != 1:
-        fail("episodes", "Fig. 9 takes a single M, e.g. [5]")
+    if not config.experiment or "/" in config.experiment:
+        fail(
+            "experiment",
+            f"must be a non-empty name without '/', got {config.experiment!r}",
+        )
+    if not config.task:
+        fail("task", "must name a task: plate, wam or package.module:Name")
+    if config.sweep_mode not in SWEEP_MODES:
+        fail("sweep_mode", f"must be grid or zip, got {config.sweep_mode!r}")
+    if config.max_sweep_points < 1:
+        fail("max_sweep_points", f"must be positive, got {config.max_sweep_points}")
     if isinstance(config, IteratedConfig):
         if not config.scenarios:
             fail("scenarios", "must name at least one scenario")
@@ -237,7 +275,8 @@ def _validate(config: BaseConfig, source: str) -> None:
             except ValueError:
                 fail(
                     "scenarios",
-                    f"unknown scenario {name!r}: use NIW, IW, R3 or nu=<value>",
+                    f"unknown scenario {name!r}: use "
+                    f"{', '.join(FIXED_SCENARIOS)} or nu=<value>",
                 )
             if nu is not None and not 0.0 <= nu <= 1.0:
                 fail("scenarios", f"{name}: nu must lie in [0, 1]")
@@ -250,30 +289,42 @@ def _validate(config: BaseConfig, source: str) -> None:
             )
         if config.init_sigma <= 0:
             fail("init_sigma", f"must be positive, got {config.init_sigma}")
+        if not 0.0 <= config.nu <= 1.0:
+            fail("nu", f"must lie in [0, 1], got {config.nu}")
         if config.chunk < 0:
             fail("chunk", f"must be 0 or a positive integer, got {config.chunk}")
+
+
+def config_class(raw: dict, source: str) -> type[BaseConfig]:
+    """The config class of a raw mapping's ``kind``."""
+    kind = raw.get("kind")
+    if kind is None:
+        raise ConfigError(source, "kind", f"is required: one of {', '.join(KINDS)}")
+    if not isinstance(kind, str) or kind not in CONFIG_CLASSES:
+        raise ConfigError(
+            source, "kind", f"unknown kind {kind!r}: one of {', '.join(KINDS)}"
+        )
+    return CONFIG_CLASSES[kind]
 
 
 def from_mapping(raw: Any, source: str = "<config>") -> BaseConfig:
     """Build and validate a config from a parsed YAML mapping."""
     if not isinstance(raw, dict):
         raise ConfigError(source, None, "the file must hold a YAML mapping of keys")
-    experiment = raw.get("experiment")
-    if experiment is None:
-        raise ConfigError(source, "experiment", f"is required: one of {EXPERIMENTS}")
-    if experiment not in CONFIG_CLASSES:
-        raise ConfigError(
-            source,
-            "experiment",
-            f"unknown experiment {experiment!r}: one of {', '.join(EXPERIMENTS)}",
-        )
-    cls = CONFIG_CLASSES[experiment]
+    cls = config_class(raw, source)
     hints = typing.get_type_hints(cls)
     known = {f.name for f in dataclasses.fields(cls)}
-    values = {}
+    values = {"experiment": Path(source).stem or "experiment"}
     for key, value in raw.items():
         if key not in known:
-            raise ConfigError(source, key, f"unknown key for experiment {experiment}")
+            raise ConfigError(source, key, f"unknown key for kind {raw['kind']}")
+        if key == "task" and isinstance(value, dict):
+            raise ConfigError(
+                source,
+                key,
+                "names the task (plate, wam or package.module:Name); parameter "
+                "overrides go under task_params",
+            )
         try:
             values[key] = _check_type(value, hints[key], key)
         except TypeError as error:
@@ -287,7 +338,8 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
     """Read a YAML config file and apply ``key=value`` overrides (``--set``).
 
     An override's value is parsed as YAML (``trials=4``, ``episodes=[5]``);
-    dotted keys reach into the ``task`` mapping (``task.init_high=[1, 0]``).
+    dotted keys reach into the ``task_params`` and ``sweep`` mappings
+    (``task_params.init_high=[1, 0]``, ``sweep.init_sigma=[0.1, 0.2]``).
     """
     source = str(path)
     try:
@@ -315,13 +367,18 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
                 source, key, f"--set value {text_value!r} is not valid YAML"
             ) from None
         head, _, sub = key.partition(".")
-        cls = CONFIG_CLASSES.get(raw.get("experiment"), BaseConfig)
+        cls = CONFIG_CLASSES.get(raw.get("kind"), BaseConfig)
         if head not in {f.name for f in dataclasses.fields(cls)}:
             raise ConfigError(source, key, "--set names no key of this config")
         if sub:
-            if head != "task":
-                raise ConfigError(source, key, "--set: only 'task' has sub-keys")
-            raw["task"] = {**(raw.get("task") or {}), sub: value}
+            if head not in ("task_params", "sweep"):
+                raise ConfigError(
+                    source, key, "--set: only task_params and sweep have sub-keys"
+                )
+            mapping = raw.get(head) or {}
+            if not isinstance(mapping, dict):
+                raise ConfigError(source, head, "must be a mapping")
+            raw[head] = {**mapping, sub: value}
         else:
             raw[head] = value
     return from_mapping(raw, source)

@@ -1,59 +1,28 @@
-"""The paper's experiments as compiled programs, one per sweep cell.
+"""What every experiment kind shares: the task, trial keys, timed compiles, cells.
 
-A *cell* is one value of ``M`` (the only key that changes static shapes). Each
-cell runs all of its trials (and, for the iterated experiments, all of its
-scenarios) in one jitted call; nothing loops in Python over trials, scenarios,
-iterations, ``nu`` or folds, except that an iterated run may be cut into
-compiled chunks of iterations so that progress can be reported between them.
-
-* ``fig4`` / ``fig5`` (Sec. 3.3, one step): the target ``theta_L = (k_L,
-  sigma_L)`` is fixed; ``D^{L-1}`` holds ``M`` episodes of ``theta_{L-1} = (k_L
-  - beta, sigma_L)``, ``beta ~ U[0, 0.2]^2``; AIW(nu) is fitted from it for
-  every ``nu`` on the grid, and each fit's true ``J`` is estimated by Monte Carlo
-  under common random numbers, beside its K-fold IWCV estimate (all three
-  normalisers). Fig. 5 reads NIW (``nu = 0``), IW (``nu = 1``) and AIW+IWCV
-  (``nu`` chosen by IWCV) off the same arrays, for a grid of ``M``.
-* ``fig6`` / ``fig9`` (iterated): whole R^3 runs (:mod:`r3jax.learn.r3`) per
-  scenario, all scenarios sharing the trial keys, so that every scenario of a
-  trial starts from the same initial policy and sees the same initial states
-  and noise.
+A *cell* is one value of ``M`` (the only swept key that changes static
+shapes). Each cell runs all of its sweep points, scenarios and trials in one
+jitted call; nothing loops in Python over them, nor over iterations, ``nu`` or
+folds, except that an iterated run may be cut into compiled chunks of
+iterations so that progress can be reported between them. The kinds
+themselves live in :mod:`r3jax.runner.kinds`.
 """
 
+import hashlib
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from r3jax.core.aiw import fit_from_stats
-from r3jax.core.iwcv import (
-    NORMALIZERS,
-    iwcv_scores_from_stats,
-    select_nu,
-    stratified_folds,
-)
-from r3jax.core.policy import GaussianPolicy, linear_features
-from r3jax.core.stats import trajectory_log_likelihood
-from r3jax.learn.r3 import (
-    Hyperparams,
-    R3Config,
-    hyperparams,
-    make_r3,
-    record_dataset,
-)
-from r3jax.learn.rollout import expected_return
+from r3jax import tasks
 from r3jax.runner import programs
-from r3jax.runner.config import (
-    BaseConfig,
-    ConfigError,
-    IteratedConfig,
-    OneStepConfig,
-    scenario_nu,
-    to_mapping,
-)
-from r3jax.runner.parallel import padded_trial_keys, place, to_host, trial_sharding
+from r3jax.runner.config import BaseConfig, ConfigError, to_mapping
+from r3jax.runner.parallel import padded_trial_keys, place
 
 Report = Callable[[str], None]
 
@@ -69,28 +38,36 @@ def cell_name(episodes: int) -> str:
 
 
 def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
-    """The task and its parameters, with the config's ``task`` overrides.
+    """The task named by ``config.task`` and its parameters, with the config's
+    ``task_params`` overrides.
 
     Raises:
-      ConfigError: for an override that names no parameter or has the wrong
-        shape (key ``task.<name>``).
+      ConfigError: for a task that cannot be made (key ``task``), and for an
+        override that names no parameter or has the wrong shape (key
+        ``task_params.<name>``).
     """
-    if config.task_name == "wam":
-        from r3jax.tasks.wam import Wam
+    try:
+        task = tasks.make(config.task)
+    except ValueError as error:
+        raise ConfigError(source, "task", str(error)) from None
+    return task, task_params(task, config.task_params, source)
 
-        task = Wam()
-    else:
-        from r3jax.tasks.plate import Plate
 
-        task = Plate()
+def task_params(task, overrides: dict, source: str = "<config>", prefix="task_params"):
+    """``task.default_params()`` with ``overrides`` (by field name) applied."""
     params = task.default_params()
+    fields = getattr(params, "_fields", None)
+    if fields is None and overrides:
+        raise ConfigError(
+            source, prefix, "this task's parameters are not a NamedTuple of fields"
+        )
     updates = {}
-    for name, value in config.task.items():
-        key = f"task.{name}"
-        if name not in params._fields:
-            known = ", ".join(params._fields)
+    for name, value in overrides.items():
+        key = f"{prefix}.{name}"
+        if name not in fields:
+            known = ", ".join(fields)
             raise ConfigError(source, key, f"unknown task parameter (known: {known})")
-        default = getattr(params, name)
+        default = jnp.asarray(getattr(params, name))
         try:
             array = jnp.asarray(value, default.dtype)
         except (TypeError, ValueError):
@@ -100,10 +77,49 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
                 source, key, f"must have shape {list(default.shape)}, got {value!r}"
             )
         updates[name] = array
-    return task, params._replace(**updates)
+    return params._replace(**updates) if updates else params
 
 
-def _identity(config: BaseConfig, episodes: int, role: str) -> dict:
+def stack(trees: list) -> Any:
+    """Stack pytrees of equal structure along a new leading axis."""
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *trees)
+
+
+class Point(NamedTuple):
+    """One sweep point of a cell (:mod:`r3jax.runner.sweep`)."""
+
+    values: dict  # {key: value} as the sweep lists them; {} when unswept
+    config: BaseConfig  # the config with those values set
+    task_params: Any  # the task's parameter pytree at this point
+
+
+def make_points(config: BaseConfig, task, source: str = "<config>") -> list[Point]:
+    """Every sweep point of ``config`` (one, ``{}``, without a sweep), checked."""
+    from r3jax.runner.sweep import point_config, sweep_points
+
+    points = []
+    for values in sweep_points(config, source):
+        resolved = point_config(config, values, source)
+        params = task_params(task, resolved.task_params, source)
+        points.append(Point(values, resolved, params))
+    return points
+
+
+def _task_source(task) -> str:
+    """A digest of the source file defining a user's task (not r3jax's own:
+    :mod:`r3jax.runner.programs` hashes those), so that editing the task
+    invalidates its cached programs."""
+    module = sys.modules.get(type(task).__module__)
+    path = getattr(module, "__file__", None)
+    if type(task).__module__.startswith("r3jax.") or not path:
+        return ""
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError:
+        return ""
+
+
+def identity(config: BaseConfig, task, episodes: int, role: str) -> dict:
     """What names a cell's program in :mod:`r3jax.runner.programs`."""
     resolved = to_mapping(config)
     resolved.pop("seed")  # the seed only changes the program's inputs
@@ -111,11 +127,11 @@ def _identity(config: BaseConfig, episodes: int, role: str) -> dict:
         "config": resolved,
         "cell": episodes,
         "role": role,
-        "task": config.task_name,
+        "task_source": _task_source(task),
     }
 
 
-def _timed_call(
+def timed_call(
     function, args, report: Report, label: str, identity: dict, out_shardings=None
 ):
     """Compile ``function`` for ``args``, run it, and time both phases."""
@@ -130,206 +146,18 @@ def _timed_call(
     return out, compiled, compile_seconds, run_seconds
 
 
-# --------------------------------------------------------------------------
-# One-step experiments (Figs. 4 and 5)
+def over_points(function, swept: bool, in_axes):
+    """``function`` vmapped over a leading sweep-point axis, when there is one.
 
-
-def make_one_step_trial(config: OneStepConfig, task, episodes: int):
-    """``trial(key, task_params) -> dict`` of one Fig. 4 trial (one subsystem)."""
-    if task.num_subsystems != 1:
-        raise ValueError("the one-step experiments are defined for one subsystem")
-    features = linear_features
-    nu_grid = jnp.asarray(config.nu_grid)
-    gamma = jnp.asarray(config.gamma)
-    target = GaussianPolicy(
-        k=jnp.asarray(config.target_k)[None, :],
-        sigma=jnp.asarray([config.target_sigma]),
-    )
-
-    def trial(key, task_params):
-        key_beta, key_dataset, key_folds, key_eval = jax.random.split(key, 4)
-        beta = jax.random.uniform(key_beta, target.k.shape, maxval=config.perturbation)
-        behaviour = target._replace(k=target.k - beta)
-        data = record_dataset(
-            key_dataset,
-            task,
-            task_params,
-            behaviour,
-            features,
-            episodes,
-            config.steps,
-            gamma,
-        )
-        # One subsystem: drop the subsystem axis.
-        stats = jax.tree.map(lambda x: x[:, 0], data.stats)
-        returns, em_weights = data.returns[:, 0], data.em_weights[:, 0]
-        log_p_behaviour = data.log_p_behaviour[:, 0]
-        log_w = (
-            trajectory_log_likelihood(stats, target.k[0], target.sigma[0])
-            - log_p_behaviour
-        )
-
-        def fit(nu):
-            return fit_from_stats(
-                stats, em_weights, log_w, nu, None, config.sigma_floor
-            )
-
-        k, sigma = jax.vmap(fit)(nu_grid)  # [G, b], [G]
-
-        def true_return(k, sigma):
-            policy = GaussianPolicy(k[None], sigma[None])
-            return expected_return(
-                key_eval,
-                task,
-                task_params,
-                policy,
-                features,
-                config.eval_episodes,
-                config.steps,
-                gamma,
-            )[0]
-
-        out = {"true_return": jax.vmap(true_return)(k, sigma), "beta": beta[0]}
-        folds = stratified_folds(
-            key_folds, jnp.zeros(episodes, jnp.int32), config.folds
-        )
-        for normalizer in NORMALIZERS:
-            out[f"iwcv_{normalizer}"] = iwcv_scores_from_stats(
-                stats,
-                em_weights,
-                returns,
-                log_p_behaviour,
-                log_w,
-                folds,
-                nu_grid,
-                num_folds=config.folds,
-                normalizer=normalizer,
-                sigma_floor=config.sigma_floor,
-            )
-        out["nu_iwcv"] = select_nu(out[f"iwcv_{config.normalizer}"], nu_grid)
-        return out
-
-    return trial
-
-
-def run_one_step_cell(config, task, task_params, episodes, report, mesh):
-    trial = make_one_step_trial(config, task, episodes)
-    program = jax.vmap(trial, (0, None))
-    label = f"{config.experiment} {cell_name(episodes)} ({config.trials} trials)"
-    args = (sharded_trial_keys(config, episodes, mesh), place(task_params, mesh, None))
-    identity = _identity(config, episodes, "one-step")
-    out, _, compile_s, run_s = _timed_call(
-        with_key_data(program), args, report, label, identity
-    )
-    arrays = {k: v[: config.trials] for k, v in to_host(out).items()}
-    return CellResult(arrays, compile_s, run_s)
-
-
-# --------------------------------------------------------------------------
-# Iterated experiments (Figs. 6 and 9)
-
-
-def scenario_hyperparams(config: IteratedConfig, task, task_params) -> Hyperparams:
-    """The scenarios' :class:`Hyperparams`, stacked along a leading axis."""
-    stacked = []
-    for name in config.scenarios:
-        nu = scenario_nu(name)
-        stacked.append(
-            hyperparams(
-                task,
-                nu=0.0 if nu is None else nu,
-                select_nu=nu is None,
-                nu_grid=config.nu_grid,
-                gamma=config.gamma,
-                sigma_floor=config.sigma_floor,
-                init_k_low=config.init_k[0],
-                init_k_high=config.init_k[1],
-                init_sigma=config.init_sigma,
-                task_params=task_params,
-            )
-        )
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *stacked)
-
-
-def r3_config(config: IteratedConfig, task, episodes: int) -> R3Config:
-    """The static :class:`R3Config` of one cell of an iterated experiment."""
-    return R3Config(
-        task=task,
-        iterations=config.iterations,
-        episodes=episodes,
-        steps=config.steps,
-        folds=config.folds,
-        normalizer=config.normalizer,
-        eval_episodes=config.eval_episodes,
-        nu_grid_size=len(config.nu_grid),
-    )
-
-
-def run_iterated_cell(config, task, task_params, episodes, report, mesh):
-    r3 = make_r3(r3_config(config, task, episodes))
-    hp = place(scenario_hyperparams(config, task, task_params), mesh, None)
-    keys = sharded_trial_keys(config, episodes, mesh)
-
-    def batched(f, scenario_axes):
-        """``f`` over trials (inner; hp shared) and scenarios (outer)."""
-        return jax.vmap(jax.vmap(f, (0, None)), scenario_axes)
-
-    label = (
-        f"{config.experiment} {cell_name(episodes)} ({len(config.scenarios)} "
-        f"scenarios x {config.trials} trials x {config.iterations} iterations)"
-    )
-    chunk = config.chunk or config.iterations
-    if chunk >= config.iterations:
-        # Every scenario of a trial gets the same key (common random numbers).
-        program = with_key_data(batched(r3.train, (None, 0)))
-        (state, metrics), _, compile_s, run_s = _timed_call(
-            program, (keys, hp), report, label, _identity(config, episodes, "train")
-        )
-    else:
-        # Every leaf of the state and the metrics is [S, T, ...]: keep the
-        # trial axis sharded between chunks, so each chunk is called with the
-        # shardings it was compiled for.
-        by_trial = trial_sharding(mesh, axis=1)
-        init = jax.jit(
-            with_key_data(batched(r3.init, (None, 0))), out_shardings=by_trial
-        )
-        state = init(keys, hp)
-        compile_s = run_s = 0.0
-        chunks, done, compiled = [], 0, {}
-        while done < config.iterations:
-            size = min(chunk, config.iterations - done)
-            if size not in compiled:
-                program = batched(lambda s, h, n=size: r3.run(s, h, n), (0, 0))
-                (state, part), compiled[size], c_s, r_s = _timed_call(
-                    program,
-                    (state, hp),
-                    report,
-                    label,
-                    _identity(config, episodes, f"chunk of {size}"),
-                    out_shardings=by_trial,
-                )
-                compile_s += c_s
-            else:
-                start = time.perf_counter()
-                state, part = jax.block_until_ready(compiled[size](state, hp))
-                r_s = time.perf_counter() - start
-            run_s += r_s
-            done += size
-            chunks.append(part)
-            report(f"{label}: iteration {done}/{config.iterations} ({run_s:.1f} s)")
-        metrics = jax.tree.map(lambda *parts: jnp.concatenate(parts, axis=2), *chunks)
-    # Per-iteration metrics of theta_L, and the learned theta_{L+1} after the
-    # last update. Leaves are [S, T_padded, ...]: drop the padding trials.
-    learned = {"final_k": state.policy.k, "final_sigma": state.policy.sigma}
-    arrays = {
-        name: value[:, : config.trials]
-        for name, value in to_host({**metrics.arrays(), **learned}).items()
-    }
-    return CellResult(arrays, compile_s, run_s)
+    Without a sweep the program has no point axis at all, so an unswept run
+    is exactly the program it was before sweeps existed.
+    """
+    return jax.vmap(function, in_axes) if swept else function
 
 
 def trial_keys(config: BaseConfig, episodes: int) -> jax.Array:
-    """``[T]`` keys of a cell: independent of the other cells and of scenarios."""
+    """``[T]`` keys of a cell: independent of the other cells, shared by every
+    scenario and sweep point."""
     return jax.random.split(_cell_key(config, episodes), config.trials)
 
 
@@ -350,8 +178,9 @@ def with_key_data(program):
     return lambda key_data, *rest: program(jax.random.wrap_key_data(key_data), *rest)
 
 
-def run_cell(config, task, task_params, episodes, report, mesh) -> CellResult:
-    """Run one cell (one ``M``) on ``mesh``: all trials, one compiled program."""
-    iterated = isinstance(config, IteratedConfig)
-    runner = run_iterated_cell if iterated else run_one_step_cell
-    return runner(config, task, task_params, episodes, report, mesh)
+def run_cell(config, task, points, episodes, report, mesh) -> CellResult:
+    """Run one cell (one ``M``) on ``mesh``: every point, scenario and trial in
+    one compiled program (see :mod:`r3jax.runner.kinds`)."""
+    from r3jax.runner.kinds import kind_of
+
+    return kind_of(config).run_cell(config, task, points, episodes, report, mesh)

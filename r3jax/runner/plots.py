@@ -1,6 +1,16 @@
-"""PNG figures in the style of the paper's: trial means with standard-error bands."""
+"""PNG figures in the style of the paper's: trial means with standard-error bands.
 
+A kind describes its figures as :class:`Panel` s of :class:`Curve` s
+(:mod:`r3jax.runner.kinds`); this module draws them. Without a sweep each
+panel is one PNG, ``<experiment>_<panel>.png``. With a sweep each panel is
+one PNG holding a subplot per point, and a sweep over two keys in ``grid``
+mode also gets heat maps of the kind's headline numbers, each cell
+annotated with its mean and standard error.
+"""
+
+import math
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import matplotlib
 
@@ -14,16 +24,49 @@ STYLE = {
     "NIW": dict(color="tab:blue", marker="o", label=r"$\nu=0$ (NIW)"),
     "IW": dict(color="tab:red", marker="s", label=r"$\nu=1$ (IW)"),
     "R3": dict(color="tab:green", marker="^", label=r"$\nu$ by IWCV (R$^3$)"),
+    "RWR": dict(color="tab:gray", marker="x", label="RWR (no reuse)"),
+    "AIW": dict(color="tab:purple", marker="d", label=r"AIW (fixed $\nu$)"),
     "AIW+IWCV": dict(color="tab:green", marker="^", label=r"AIW+IWCV"),
 }
 
 
-def _band(ax, x, mean, se, **style):
-    mean, se = np.asarray(mean), np.asarray(se)
-    ax.plot(x, mean, markersize=4, **style)
-    ax.fill_between(
-        x, mean - se, mean + se, color=style.get("color"), alpha=0.2, linewidth=0
-    )
+class Curve(NamedTuple):
+    x: Any
+    mean: Any
+    se: Any
+    style: dict
+
+
+class Panel(NamedTuple):
+    name: str  # file-name suffix
+    title: str
+    xlabel: str
+    ylabel: str
+    band: str  # what the shaded bands are
+    curves: list[Curve]
+
+
+def band_label(trials: int) -> str:
+    return f"bands: ± 1 s.e. over {trials} trials"
+
+
+def _draw(ax, panel: Panel, title: str) -> None:
+    ax.set_title(title, fontsize=9)
+    ax.set_xlabel(panel.xlabel)
+    ax.set_ylabel(panel.ylabel)
+    ax.grid(alpha=0.3)
+    for curve in panel.curves:
+        mean, se = np.asarray(curve.mean, float), np.asarray(curve.se, float)
+        ax.plot(curve.x, mean, markersize=4, **curve.style)
+        ax.fill_between(
+            curve.x,
+            mean - se,
+            mean + se,
+            color=curve.style.get("color"),
+            alpha=0.2,
+            linewidth=0,
+        )
+    ax.legend(fontsize=7, title=panel.band, title_fontsize=7)
 
 
 def _save(fig, path: Path) -> Path:
@@ -33,85 +76,78 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def _new(title, xlabel, ylabel):
-    fig, ax = plt.subplots(figsize=(5.0, 3.6))
-    ax.set_title(title, fontsize=10)
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    return fig, ax
+def plot(config, summary: dict, out_dir: Path) -> list[Path]:
+    """Write the run's PNGs into ``out_dir``; returns their paths."""
+    from r3jax.runner.kinds import KINDS
+    from r3jax.runner.summary import per_point_summaries
+    from r3jax.runner.sweep import point_label
 
-
-def plot(summary: dict, out_dir: Path, trials: int) -> list[Path]:
-    """Write one PNG per panel of the summary's figure; returns their paths."""
     out_dir = Path(out_dir)
-    experiment = summary["experiment"]
+    kind = KINDS[summary["kind"]]
+    experiment, trials = summary["experiment"], summary["trials"]
+    summaries = per_point_summaries(summary)
+    per_point = [kind.panels(config, s, trials) for s in summaries]
     paths = []
-    if experiment == "fig4":
-        panels = [
-            (
-                "true_return",
-                "fig4a_true_return.png",
-                r"Fig. 4(a): true expected return $J(\hat\theta_{L+1}(\nu))$",
-            ),
-            (
-                "iwcv",
-                "fig4b_iwcv.png",
-                f"Fig. 4(b): IWCV estimate ({summary['normalizer']} normaliser)",
-            ),
-        ]
-        for key, name, title in panels:
-            fig, ax = _new(
-                f"{title}, {trials} trials",
-                r"flattening parameter $\nu$",
-                "expected return",
+    points = summary["points"]
+    for index, panel in enumerate(per_point[0]):
+        if len(points) == 1 and not points[0]:
+            fig, ax = plt.subplots(figsize=(5.0, 3.6))
+            _draw(ax, panel, f"{experiment} ({summary['task']}): {panel.title}")
+        else:
+            cols = min(len(points), 4)
+            rows = math.ceil(len(points) / cols)
+            fig, axes = plt.subplots(
+                rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False
             )
-            for i, m in enumerate(summary["M"]):
-                _band(
-                    ax,
-                    summary["nu"],
-                    summary[key][str(m)],
-                    summary[f"{key}_se"][str(m)],
-                    color=f"C{i}",
-                    marker="o",
-                    label=f"M = {m}",
+            for ax, point, panels in zip(axes.flat, points, per_point, strict=False):
+                _draw(ax, panels[index], point_label(point))
+            for ax in axes.flat[len(points) :]:
+                ax.set_visible(False)
+            fig.suptitle(f"{experiment} ({summary['task']}): {panel.title}")
+        paths.append(_save(fig, out_dir / f"{experiment}_{panel.name}.png"))
+    keys = list(points[0])
+    if len(keys) == 2 and config.sweep_mode == "grid":
+        for name, title, mean, se in kind.heat_maps(config, summaries):
+            paths.append(
+                _heat_map(
+                    out_dir / f"{experiment}_heat_{name}.png",
+                    f"{experiment}: {title}",
+                    points,
+                    keys,
+                    mean,
+                    se,
+                    trials,
                 )
-            ax.legend(fontsize=8)
-            paths.append(_save(fig, out_dir / name))
-    elif experiment == "fig5":
-        fig, ax = _new(
-            f"Fig. 5: one-step expected return, {trials} trials",
-            "number of episodes M",
-            "expected return",
-        )
-        for name, curve in summary["return"].items():
-            _band(ax, summary["M"], curve, summary["return_se"][name], **STYLE[name])
-        ax.legend(fontsize=8)
-        paths.append(_save(fig, out_dir / "fig5.png"))
-    else:
-        blocks = (
-            {"": (summary["return"], summary["return_se"])}
-            if experiment == "fig9"
-            else {
-                m: (summary["return"][m], summary["return_se"][m])
-                for m in summary["return"]
-            }
-        )
-        for m, (curves, ses) in blocks.items():
-            where = "simulated Barrett WAM" if experiment == "fig9" else f"M = {m}"
-            fig, ax = _new(
-                f"Fig. {experiment[3:]}: {where}, {trials} trials",
-                "iteration",
-                "expected return",
             )
-            for scenario, curve in curves.items():
-                style = STYLE.get(scenario, dict(marker=".", label=scenario))
-                _band(ax, np.arange(1, len(curve) + 1), curve, ses[scenario], **style)
-            ax.legend(fontsize=8)
-            name = (
-                f"{experiment}.png"
-                if experiment == "fig9"
-                else f"{experiment}_M{m}.png"
-            )
-            paths.append(_save(fig, out_dir / name))
     return paths
+
+
+def _heat_map(path, title, points, keys, mean, se, trials) -> Path:
+    """A grid sweep's headline number over its two keys, annotated."""
+    rows = list(dict.fromkeys(_text(p[keys[0]]) for p in points))
+    cols = list(dict.fromkeys(_text(p[keys[1]]) for p in points))
+    grid = np.full((len(rows), len(cols)), np.nan)
+    notes = [[""] * len(cols) for _ in rows]
+    for i, point in enumerate(points):
+        r, c = rows.index(_text(point[keys[0]])), cols.index(_text(point[keys[1]]))
+        grid[r, c] = mean[i]
+        notes[r][c] = f"{mean[i]:.3g}" + ("" if se is None else f"\n±{se[i]:.2g}")
+    fig, ax = plt.subplots(figsize=(1.3 * len(cols) + 2.5, 1.0 * len(rows) + 1.8))
+    image = ax.imshow(grid, cmap="viridis", aspect="auto")
+    for r in range(len(rows)):
+        for c in range(len(cols)):
+            ax.text(
+                c, r, notes[r][c], ha="center", va="center", fontsize=7, color="white"
+            )
+    ax.set_xticks(range(len(cols)), cols, fontsize=7)
+    ax.set_yticks(range(len(rows)), rows, fontsize=7)
+    ax.set_xlabel(keys[1].removeprefix("task_params."))
+    ax.set_ylabel(keys[0].removeprefix("task_params."))
+    caption = "" if se is None else f" (± 1 s.e. over {trials} trials)"
+    ax.set_title(title + caption, fontsize=8)
+    fig.colorbar(image, ax=ax)
+    return _save(fig, path)
+
+
+def _text(value) -> str:
+    return str(value)

@@ -5,6 +5,8 @@ Layout of ``runs/<name>/``::
     config.yaml        the resolved config (every key, defaults included)
     cells/M5.npz       raw arrays of one finished cell, with its timings
     arrays.npz         all cells' arrays, keys "<cell>/<name>" (e.g. "M5/nu")
+    curves.csv         the same in long format: a row per point, M, scenario,
+                       trial and iteration (or nu)
     summary.json       means, standard errors and timings; written last
     *.png              one figure per panel
 
@@ -117,8 +119,10 @@ class RunDirectory:
         cells: dict[str, dict[str, np.ndarray]],
         summary: dict,
         write_plots: Callable[[Path], list[Path]],
+        curves_csv: str = "",
     ) -> list[Path]:
-        """Write ``arrays.npz``, the plots and, last, ``summary.json``."""
+        """Write ``arrays.npz``, ``curves.csv``, the plots and, last,
+        ``summary.json``."""
         flat = {
             f"{cell}/{key}": value
             for cell, arrays in cells.items()
@@ -126,6 +130,10 @@ class RunDirectory:
         }
         data = _npz_bytes(flat)
         atomic_write(self.path / "arrays.npz", lambda f: f.write(data))
+        if curves_csv:
+            atomic_write(
+                self.path / "curves.csv", lambda f: f.write(curves_csv), binary=False
+            )
         pngs = write_plots(self.path)
         text = json.dumps(summary, indent=1)
         atomic_write(self.path / "summary.json", lambda f: f.write(text), binary=False)

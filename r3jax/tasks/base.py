@@ -39,7 +39,11 @@ import jax.numpy as jnp
 
 
 class Task(Protocol):
-    """What the learning loop needs from a task."""
+    """What the learning loop needs from a task.
+
+    Optionally, ``subsystem_names: tuple[str, ...]`` (``A`` names) labels the
+    subsystems in summaries and plots.
+    """
 
     num_subsystems: int  # A: independent 1-D action dimensions
     obs_dim: int  # d: size of each subsystem's state vector
@@ -63,3 +67,43 @@ def episode_done(state: Any) -> jax.Array:
     if done is None:
         return jnp.zeros(jnp.shape(state.reward)[:-1], bool)
     return jnp.asarray(done, bool)
+
+
+#: What :func:`check_task` requires of a task object.
+PROTOCOL_MEMBERS = ("num_subsystems", "obs_dim", "default_params", "reset", "step")
+
+
+def check_task(task: Any, name: str = "task") -> None:
+    """Raise ``ValueError`` unless ``task`` has the protocol's members.
+
+    Also checks that ``num_subsystems`` and ``obs_dim`` are positive integers
+    and that the task is hashable (it is static configuration of a jitted
+    program).
+    """
+    missing = [m for m in PROTOCOL_MEMBERS if not hasattr(task, m)]
+    if missing:
+        raise ValueError(
+            f"{name} ({type(task).__name__}) lacks the task protocol's "
+            f"{', '.join(missing)} (see r3jax.tasks.base)"
+        )
+    for member in ("default_params", "reset", "step"):
+        if not callable(getattr(task, member)):
+            raise ValueError(f"{name}: {member} must be callable")
+    for member in ("num_subsystems", "obs_dim"):
+        value = getattr(task, member)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(
+                f"{name}: {member} must be a positive integer, got {value!r}"
+            )
+    try:
+        hash(task)
+    except TypeError:
+        raise ValueError(f"{name} must be hashable: it is closed over by jit") from None
+
+
+def subsystem_names(task: Any) -> tuple[str, ...]:
+    """``task.subsystem_names`` if it has them, else ``("0", "1", ...)``."""
+    names = getattr(task, "subsystem_names", None)
+    if names is None:
+        return tuple(str(i) for i in range(task.num_subsystems))
+    return tuple(names)

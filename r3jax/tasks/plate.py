@@ -49,6 +49,7 @@ class Plate:
     """Ball on a plate whose angle is the action (``A = 1``, ``d = 2``)."""
 
     num_subsystems = 1
+    subsystem_names = ("plate",)
     obs_dim = 2
 
     def __hash__(self):

@@ -357,6 +357,7 @@ class Wam:
     """
 
     num_subsystems = 2
+    subsystem_names = ("roll", "pitch")
     obs_dim = 3
 
     def __init__(self, **option):

@@ -13,6 +13,8 @@ from r3jax.runner import cli
 
 TINY_FIG9 = """\
 experiment: fig9
+kind: iterated
+task: wam
 trials: 2
 episodes: [2]
 folds: 2
@@ -54,9 +56,13 @@ def test_tiny_r3_run_on_the_arm(tmp_path):
     assert not np.allclose(k[:, :, 0], k[:, :, 1])
     summary = json.loads((out / "summary.json").read_text())
     assert summary["experiment"] == "fig9" and summary["iterations"] == 2
-    assert set(summary["return"]) == {"NIW", "IW", "R3"}
-    assert set(summary["return_roll"]) == {"NIW", "IW", "R3"}
-    total = np.asarray(summary["return"]["R3"])
-    parts = np.asarray(summary["return_roll"]["R3"]) + summary["return_pitch"]["R3"]
+    assert set(summary["return"]["2"]) == {"NIW", "IW", "R3"}
+    assert set(summary["return_roll"]["2"]) == {"NIW", "IW", "R3"}
+    total = np.asarray(summary["return"]["2"]["R3"])
+    parts = np.asarray(summary["return_roll"]["2"]["R3"]) + np.asarray(
+        summary["return_pitch"]["2"]["R3"]
+    )
     np.testing.assert_allclose(total, parts, rtol=1e-6)
-    assert (out / "fig9.png").read_bytes().startswith(b"\x89PNG")
+    assert (out / "fig9_M2.png").read_bytes().startswith(b"\x89PNG")
+    # Termination: the evaluation episodes report how long the ball stayed on.
+    assert np.all((arrays["M2/eval_steps"] >= 1) & (arrays["M2/eval_steps"] <= 50))

@@ -14,6 +14,7 @@ from r3jax.runner import cli, experiments
 REPO = Path(__file__).parents[2]
 TINY = """\
 experiment: {experiment}
+kind: {kind}
 trials: 2
 episodes: [5, 10]
 steps: 5
@@ -45,8 +46,9 @@ def run(cache_dir, capsys):
 
 
 def _config(tmp_path, experiment="fig6", extra=""):
-    text = (TINY_ITERATED if experiment in ("fig6", "fig9") else TINY).format(
-        experiment=experiment
+    iterated = experiment in ("fig6", "fig9")
+    text = (TINY_ITERATED if iterated else TINY).format(
+        experiment=experiment, kind="iterated" if iterated else "one_step"
     )
     path = tmp_path / f"{experiment}.yaml"
     path.write_text(text + extra)
@@ -165,32 +167,82 @@ def test_one_step_experiments(run, tmp_path, experiment):
     status, stdout, _ = run(config, out)
     assert status == 0
     summary = json.loads((out / "summary.json").read_text())
-    if experiment == "fig4":
-        assert summary["nu"] == [0.0, 0.5, 1.0] and summary["M"] == [5, 10]
-        assert len(summary["true_return"]["5"]) == 3 and len(summary["iwcv"]["10"]) == 3
-        pngs = ["fig4a_true_return.png", "fig4b_iwcv.png"]
-    else:
-        assert set(summary["return"]) == {"NIW", "IW", "AIW+IWCV"}
-        assert len(summary["return"]["IW"]) == 2
-        pngs = ["fig5.png"]
-    for name in pngs:
-        assert (out / name).read_bytes().startswith(PNG_MAGIC)
+    # One kind, both figures' fields: Fig. 4's curves over nu, Fig. 5's by M.
+    assert summary["experiment"] == experiment and summary["kind"] == "one_step"
+    assert summary["nu"] == [0.0, 0.5, 1.0] and summary["M"] == [5, 10]
+    assert len(summary["true_return"]["5"]) == 3 and len(summary["iwcv"]["10"]) == 3
+    assert set(summary["return"]) == {"NIW", "IW", "AIW+IWCV"}
+    assert len(summary["return"]["IW"]) == 2 and len(summary["nu_chosen"]) == 2
+    for panel in ("true_return", "iwcv", "by_M"):
+        assert (out / f"{experiment}_{panel}.png").read_bytes().startswith(PNG_MAGIC)
 
 
 BAD_INPUTS = {
-    "unknown key": ("experiment: fig6\nbogus: 1\n", (), "'bogus'"),
-    "wrong type": ("experiment: fig6\ntrials: x\n", (), "'trials'"),
-    "nu range": ("experiment: fig6\nnu_grid: [2]\n", (), "'nu_grid'"),
-    "K < 2": ("experiment: fig6\nfolds: 1\n", (), "'folds'"),
-    "M % K": ("experiment: fig6\nepisodes: [7]\n", (), "'episodes'"),
-    "non-positive": ("experiment: fig6\nsteps: 0\n", (), "'steps'"),
-    "experiment": ("experiment: fig8\n", (), "'experiment'"),
-    "scenario": ("experiment: fig6\nscenarios: [XX]\n", (), "'scenarios'"),
-    "malformed": ("experiment: [fig6\n", (), "malformed YAML"),
-    "--set": ("experiment: fig6\n", ("--set", "nope=1"), "'nope'"),
-    "task parameter": ("experiment: fig6\ntask: {mass: [1, 2]}\n", (), "'task.mass'"),
-    "task unknown": ("experiment: fig6\ntask: {colour: 1}\n", (), "'task.colour'"),
+    "unknown key": ("kind: iterated\nbogus: 1\n", (), "'bogus'"),
+    "wrong type": ("kind: iterated\ntrials: x\n", (), "'trials'"),
+    "nu range": ("kind: iterated\nnu_grid: [2]\n", (), "'nu_grid'"),
+    "K < 2": ("kind: iterated\nfolds: 1\n", (), "'folds'"),
+    "M % K": ("kind: iterated\nepisodes: [7]\n", (), "'episodes'"),
+    "non-positive": ("kind: iterated\nsteps: 0\n", (), "'steps'"),
+    "kind": ("kind: fig8\n", (), "'kind'"),
+    "scenario": ("kind: iterated\nscenarios: [XX]\n", (), "'scenarios'"),
+    "malformed": ("kind: [fig6\n", (), "malformed YAML"),
+    "--set": ("kind: iterated\n", ("--set", "nope=1"), "'nope'"),
+    "task parameter": (
+        "kind: iterated\ntask_params: {mass: [1, 2]}\n",
+        (),
+        "'task_params.mass'",
+    ),
+    "task unknown parameter": (
+        "kind: iterated\ntask_params: {colour: 1}\n",
+        (),
+        "'task_params.colour'",
+    ),
+    "task name": ("kind: iterated\ntask: trampoline\n", (), "'task'"),
+    "task path that does not import": (
+        "kind: iterated\ntask: no_such_module:Task\n",
+        (),
+        "cannot import",
+    ),
+    "task path without the object": (
+        "kind: iterated\ntask: experiments.finite_plate:Nothing\n",
+        (),
+        "no attribute",
+    ),
+    "task lacking the protocol": (
+        "kind: iterated\ntask: experiments.finite_plate:FinitePlateParams\n",
+        (),
+        "lacks the task protocol",
+    ),
+    "one_step on several subsystems": (
+        "kind: one_step\ntask: tests.runner.test_cli:TwoPlates\n",
+        (),
+        "one subsystem",
+    ),
+    "target_k length": ("kind: one_step\ntarget_k: [0.5]\n", (), "'target_k'"),
+    "sweep key names nothing": (
+        "kind: iterated\nsweep: {sigma0: [0.1]}\n",
+        (),
+        "'sweep.sigma0'",
+    ),
+    "sweep key changes shapes": (
+        "kind: iterated\nsweep: {iterations: [2, 3]}\n",
+        (),
+        "'sweep.iterations'",
+    ),
+    "sweep task parameter shape": (
+        "kind: iterated\nsweep: {task_params.init_high: [[1.0]]}\n",
+        (),
+        "'task_params.init_high'",
+    ),
 }
+
+
+class TwoPlates:
+    """A task object with two subsystems, for the one_step refusal above."""
+
+    num_subsystems, obs_dim = 2, 2
+    default_params = reset = step = staticmethod(lambda *args: None)
 
 
 @pytest.mark.parametrize("case", sorted(BAD_INPUTS))
@@ -240,8 +292,8 @@ def test_smoke_config_through_the_console_command(tmp_path, cache_dir):
     assert result.returncode == 0, result.stderr
     assert "compiling" in result.stdout and "R3" in result.stdout
     summary = json.loads((tmp_path / "smoke" / "summary.json").read_text())
-    assert summary["experiment"] == "fig6"
-    assert (tmp_path / "smoke" / "fig6_M5.png").read_bytes().startswith(PNG_MAGIC)
+    assert summary["experiment"] == "smoke"
+    assert (tmp_path / "smoke" / "smoke_M5.png").read_bytes().startswith(PNG_MAGIC)
 
 
 def test_chunked_run_matches_the_whole_run(fig6_run, run, tmp_path):

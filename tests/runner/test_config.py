@@ -17,7 +17,7 @@ def test_configs_are_shipped():
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
 def test_every_shipped_config_loads(path):
     config = load(path)
-    assert config.experiment in ("fig4", "fig5", "fig6", "fig9")
+    assert config.kind in ("one_step", "iterated")
     assert load(path) == config
     mapping = to_mapping(config)
     assert mapping["experiment"] == config.experiment
@@ -30,39 +30,47 @@ def _write(tmp_path, text, name="bad.yaml"):
 
 
 BAD = {
-    "unknown key": ("experiment: fig6\ntrails: 3\n", "trails", "unknown key"),
-    "wrong type": ("experiment: fig6\ntrials: many\n", "trials", "must be an integer"),
-    "float for int": ("experiment: fig6\nsteps: 2.5\n", "steps", "must be an integer"),
-    "nu above 1": ("experiment: fig6\nnu_grid: [0.0, 1.5]\n", "nu_grid", "[0, 1]"),
-    "nu below 0": ("experiment: fig4\nnu_grid: [-0.1]\n", "nu_grid", "[0, 1]"),
-    "K below 2": ("experiment: fig6\nfolds: 1\nepisodes: [5]\n", "folds", "at least 2"),
+    "unknown key": ("kind: iterated\ntrails: 3\n", "trails", "unknown key"),
+    "wrong type": ("kind: iterated\ntrials: many\n", "trials", "must be an integer"),
+    "float for int": ("kind: iterated\nsteps: 2.5\n", "steps", "must be an integer"),
+    "nu above 1": ("kind: iterated\nnu_grid: [0.0, 1.5]\n", "nu_grid", "[0, 1]"),
+    "nu below 0": ("kind: one_step\nnu_grid: [-0.1]\n", "nu_grid", "[0, 1]"),
+    "K below 2": ("kind: iterated\nfolds: 1\nepisodes: [5]\n", "folds", "at least 2"),
     "M not divisible": (
-        "experiment: fig5\nepisodes: [5, 12]\n",
+        "kind: one_step\nepisodes: [5, 12]\n",
         "episodes",
         "not divisible",
     ),
-    "zero trials": ("experiment: fig6\ntrials: 0\n", "trials", "positive"),
-    "zero iterations": ("experiment: fig6\niterations: 0\n", "iterations", "positive"),
-    "negative steps": ("experiment: fig4\nsteps: -3\n", "steps", "positive"),
-    "unknown experiment": ("experiment: fig7\n", "experiment", "unknown experiment"),
-    "missing experiment": ("trials: 3\n", "experiment", "required"),
+    "zero trials": ("kind: iterated\ntrials: 0\n", "trials", "positive"),
+    "zero iterations": ("kind: iterated\niterations: 0\n", "iterations", "positive"),
+    "negative steps": ("kind: one_step\nsteps: -3\n", "steps", "positive"),
+    "unknown kind": ("kind: fig7\n", "kind", "unknown kind"),
+    "missing kind": ("experiment: fig6\ntrials: 3\n", "kind", "required"),
+    "old task mapping": (
+        "kind: iterated\ntask: {init_low: [0, 0]}\n",
+        "task",
+        "task_params",
+    ),
+    "AIW nu range": ("kind: iterated\nnu: 1.5\n", "nu", "[0, 1]"),
+    "bad sweep mode": ("kind: iterated\nsweep_mode: cartesian\n", "sweep_mode", "grid"),
+    "empty experiment name": ("kind: iterated\nexperiment: ''\n", "experiment", "name"),
     "unknown scenario": (
-        "experiment: fig6\nscenarios: [NIW, R4]\n",
+        "kind: iterated\nscenarios: [NIW, R4]\n",
         "scenarios",
         "unknown scenario",
     ),
     "scenario nu range": (
-        "experiment: fig6\nscenarios: [nu=2]\n",
+        "kind: iterated\nscenarios: [nu=2]\n",
         "scenarios",
         "[0, 1]",
     ),
-    "key of another experiment": (
-        "experiment: fig4\niterations: 3\n",
+    "key of another kind": (
+        "kind: one_step\niterations: 3\n",
         "iterations",
         "unknown key",
     ),
     "unknown normaliser": (
-        "experiment: fig6\nnormalizer: median\n",
+        "kind: iterated\nnormalizer: median\n",
         "normalizer",
         "one of",
     ),
@@ -86,7 +94,7 @@ def test_missing_file(tmp_path):
 
 
 def test_malformed_yaml(tmp_path):
-    path = _write(tmp_path, "experiment: fig6\ntrials: [3\n")
+    path = _write(tmp_path, "kind: iterated\ntrials: [3\n")
     with pytest.raises(ConfigError, match="malformed YAML at line"):
         load(path)
 
@@ -97,11 +105,21 @@ def test_not_a_mapping(tmp_path):
 
 
 def test_set_overrides(tmp_path):
-    path = _write(tmp_path, "experiment: fig6\ntrials: 3\n")
-    config = load(path, ("trials=4", "episodes=[10]", "task.init_high=[1.0, 0.0]"))
+    path = _write(tmp_path, "kind: iterated\ntrials: 3\n")
+    config = load(
+        path,
+        (
+            "trials=4",
+            "episodes=[10]",
+            "task_params.init_high=[1.0, 0.0]",
+            "sweep.init_sigma=[0.1, 0.2]",
+        ),
+    )
     assert isinstance(config, IteratedConfig)
     assert config.trials == 4 and config.episodes == (10,)
-    assert config.task == {"init_high": [1.0, 0.0]}
+    assert config.task_params == {"init_high": [1.0, 0.0]}
+    assert config.sweep == {"init_sigma": [0.1, 0.2]}
+    assert config.experiment == "bad"  # the file's name, when not given
 
 
 @pytest.mark.parametrize(
@@ -110,10 +128,10 @@ def test_set_overrides(tmp_path):
         ("trails=4", "names no key"),
         ("trials", "key=value"),
         ("trials=0", "positive"),
-        ("seed.x=1", "only 'task'"),
+        ("seed.x=1", "only task_params and sweep"),
     ],
 )
 def test_bad_set(tmp_path, override, message):
-    path = _write(tmp_path, "experiment: fig6\n")
+    path = _write(tmp_path, "kind: iterated\n")
     with pytest.raises(ConfigError, match=message):
         load(path, (override,))

@@ -16,6 +16,7 @@ import pytest
 REPO = Path(__file__).parents[2]
 TINY = """\
 experiment: fig6
+kind: iterated
 trials: 3
 episodes: [5]
 steps: 5

@@ -1,0 +1,27 @@
+"""Experiment kinds: each module owns its cell program, summary, CSV and plots.
+
+A kind module provides:
+
+* ``CONFIG``: its config class (:mod:`r3jax.runner.config`);
+* ``check(config, task, source)``: what it needs of the task (raises
+  ``ConfigError``);
+* ``run_cell(config, task, points, episodes, report, mesh) -> CellResult``:
+  one compiled program for one ``M``, over every sweep point;
+* ``summarise_point(config, cells, task) -> dict``, ``METADATA``,
+  ``metadata(config)``: the summary of one point's arrays;
+* ``TABLE_HEADER``, ``table_rows(summary_point, label)``: the terminal table;
+* ``csv_rows(config, arrays_point, m) -> (columns, rows)``: ``curves.csv``;
+* ``panels(config, summary_point, trials)``, ``heat_maps(config, summaries)``:
+  the plots (:mod:`r3jax.runner.plots`).
+"""
+
+from types import ModuleType
+
+from r3jax.runner.kinds import iterated, one_step
+
+KINDS: dict[str, ModuleType] = {"one_step": one_step, "iterated": iterated}
+
+
+def kind_of(config) -> ModuleType:
+    """The kind module of a config."""
+    return KINDS[config.kind]

@@ -1,0 +1,171 @@
+"""Sweeps: many settings of traced keys in one compiled program.
+
+A config's ``sweep:`` block maps keys to lists of values::
+
+    sweep:
+      init_sigma: [0.1, 0.2, 0.4]
+      task_params.init_high: [[0.5, 0.0], [2.0, 0.0]]
+    sweep_mode: grid        # every combination (3 x 2 = 6 points); or zip
+
+A *point* is one ``{key: value}`` assignment. Every key must be a traced
+number of the config's kind (:data:`TRACED`) or a task parameter
+(``task_params.<name>``): those enter the compiled program as array leaves,
+so the points of a cell are one more ``vmap`` axis of one program, beside
+trials and scenarios, and every point sees the same trial keys (common random
+numbers). Keys that fix shapes or loop lengths (:data:`SHAPE_KEYS`) cannot be
+swept this way; ``episodes`` stays the cell axis, one program per ``M``.
+"""
+
+import dataclasses
+import itertools
+import typing
+from typing import Any
+
+from r3jax.runner.config import (
+    BaseConfig,
+    ConfigError,
+    IteratedConfig,
+    OneStepConfig,
+    _check_type,
+    _validate,
+)
+
+#: The traced keys of each kind's config that a sweep may vary.
+TRACED = {
+    OneStepConfig: ("target_k", "target_sigma", "perturbation", "gamma", "sigma_floor"),
+    IteratedConfig: ("init_sigma", "init_k", "gamma", "sigma_floor", "nu"),
+}
+#: Keys that change shapes or loop lengths: each value is its own program.
+SHAPE_KEYS = (
+    "episodes",
+    "steps",
+    "iterations",
+    "folds",
+    "trials",
+    "eval_episodes",
+    "nu_grid",
+)
+TASK_PREFIX = "task_params."
+
+
+def _check_key(config: BaseConfig, key: Any, source: str) -> None:
+    where = f"sweep.{key}"
+    if not isinstance(key, str):
+        raise ConfigError(source, "sweep", f"keys must be strings, got {key!r}")
+    if key.startswith(TASK_PREFIX):
+        if not key[len(TASK_PREFIX) :]:
+            raise ConfigError(source, where, "names no task parameter")
+        return
+    traced = TRACED[type(config)]
+    if key in SHAPE_KEYS:
+        other = " (episodes is the cell axis: list its values there)"
+        raise ConfigError(
+            source,
+            where,
+            "changes the program's shapes and cannot be swept in one program"
+            + (other if key == "episodes" else ""),
+        )
+    if key not in traced:
+        raise ConfigError(
+            source,
+            where,
+            f"is not a traced key of kind {config.kind}: sweep one of "
+            f"{', '.join(traced)} or task_params.<name>",
+        )
+
+
+def sweep_points(config: BaseConfig, source: str = "<config>") -> tuple[dict, ...]:
+    """The points of ``config.sweep`` in sweep order; ``({},)`` without a sweep.
+
+    Every point is checked as a whole config (:func:`point_config`), so a
+    value outside its key's domain is refused here, before anything runs.
+
+    Raises:
+      ConfigError: naming ``sweep.<key>`` for a key that names nothing or
+        changes shapes, an empty or non-list value list, a value of the wrong
+        type, ``zip`` lists of unequal length, or more points than
+        ``max_sweep_points``.
+    """
+    if not config.sweep:
+        return ({},)
+    hints = typing.get_type_hints(type(config))
+    columns = {}
+    for key, values in config.sweep.items():
+        _check_key(config, key, source)
+        where = f"sweep.{key}"
+        if not isinstance(values, list | tuple):
+            raise ConfigError(
+                source, where, f"must be a list of values, got {values!r}"
+            )
+        if not values:
+            raise ConfigError(source, where, "must list at least one value")
+        if not key.startswith(TASK_PREFIX):
+            try:
+                values = [_check_type(v, hints[key], key) for v in values]
+            except TypeError as error:
+                raise ConfigError(source, where, str(error)) from None
+        columns[key] = list(values)
+    keys = list(columns)
+    sizes = [len(columns[k]) for k in keys]
+    if config.sweep_mode == "zip":
+        if len(set(sizes)) > 1:
+            lengths = ", ".join(f"{k}: {n}" for k, n in zip(keys, sizes, strict=True))
+            raise ConfigError(
+                source, "sweep", f"zip needs lists of equal length ({lengths})"
+            )
+        count = sizes[0]
+    else:
+        count = 1
+        for size in sizes:
+            count *= size
+    if count > config.max_sweep_points:
+        raise ConfigError(
+            source,
+            "sweep",
+            f"{count} points exceed max_sweep_points = {config.max_sweep_points}",
+        )
+    if config.sweep_mode == "zip":
+        rows = zip(*(columns[k] for k in keys), strict=True)
+    else:
+        rows = itertools.product(*(columns[k] for k in keys))
+    points = tuple(dict(zip(keys, row, strict=True)) for row in rows)
+    for point in points:
+        point_config(config, point, source)
+    return points
+
+
+def point_config(config: BaseConfig, point: dict, source: str = "<config>"):
+    """The config of one sweep point: ``config`` with the point's values set.
+
+    The result has no sweep of its own; it is validated like any config, with
+    errors naming the swept key.
+    """
+    task_params = dict(config.task_params)
+    replaced = {}
+    for key, value in point.items():
+        if key.startswith(TASK_PREFIX):
+            task_params[key[len(TASK_PREFIX) :]] = value
+        else:
+            replaced[key] = value
+    resolved = dataclasses.replace(
+        config, sweep={}, task_params=task_params, **replaced
+    )
+    try:
+        _validate(resolved, source)
+    except ConfigError as error:
+        key = error.key if error.key in point else None
+        if key is None:
+            raise
+        raise ConfigError(
+            source, f"sweep.{key}", f"value {point[key]!r}: {error.message}"
+        ) from None
+    return resolved
+
+
+def point_label(point: dict) -> str:
+    """A short label: ``init_sigma=0.1, init_high=[2.0, 0.0]``."""
+    if not point:
+        return "unswept"
+    return ", ".join(
+        f"{key.removeprefix(TASK_PREFIX)}={value}" for key, value in point.items()
+    )

@@ -1,0 +1,83 @@
+"""Sweep points: grid and zip, the bad inputs, and per-point configs."""
+
+import pytest
+
+from r3jax.runner.config import ConfigError, load
+from r3jax.runner.sweep import point_config, sweep_points
+
+
+def _load(tmp_path, text):
+    path = tmp_path / "sweep.yaml"
+    path.write_text(text)
+    return load(path)
+
+
+def test_grid_is_cartesian_in_sweep_order(tmp_path):
+    config = _load(
+        tmp_path,
+        "kind: iterated\nsweep:\n  init_sigma: [0.1, 0.2]\n"
+        "  task_params.init_high: [[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]\n",
+    )
+    points = sweep_points(config)
+    assert len(points) == 6
+    assert points[0] == {"init_sigma": 0.1, "task_params.init_high": [1.0, 0.0]}
+    assert points[1]["task_params.init_high"] == [2.0, 0.0]
+    assert points[3]["init_sigma"] == 0.2
+    resolved = point_config(config, points[5])
+    assert resolved.init_sigma == 0.2 and resolved.sweep == {}
+    assert resolved.task_params == {"init_high": [3.0, 0.0]}
+
+
+def test_zip_pairs_the_lists(tmp_path):
+    config = _load(
+        tmp_path,
+        "kind: one_step\nsweep_mode: zip\nsweep:\n  perturbation: [0.1, 0.5]\n"
+        "  target_sigma: [0.2, 0.3]\n",
+    )
+    assert sweep_points(config) == (
+        {"perturbation": 0.1, "target_sigma": 0.2},
+        {"perturbation": 0.5, "target_sigma": 0.3},
+    )
+
+
+def test_no_sweep_is_one_empty_point(tmp_path):
+    assert sweep_points(_load(tmp_path, "kind: iterated\n")) == ({},)
+
+
+BAD = {
+    "names nothing": ("kind: iterated\nsweep: {init_sgima: [0.1]}\n", "not a traced"),
+    "changes shapes": ("kind: iterated\nsweep: {steps: [5, 10]}\n", "shapes"),
+    "episodes": ("kind: iterated\nsweep: {episodes: [5, 10]}\n", "cell axis"),
+    "key of the other kind": (
+        "kind: one_step\nsweep: {init_sigma: [0.1]}\n",
+        "not a traced",
+    ),
+    "empty list": ("kind: iterated\nsweep: {init_sigma: []}\n", "at least one"),
+    "not a list": ("kind: iterated\nsweep: {init_sigma: 0.1}\n", "list of values"),
+    "wrong type": ("kind: iterated\nsweep: {init_sigma: [0.1, fast]}\n", "number"),
+    "out of domain": ("kind: iterated\nsweep: {init_sigma: [0.1, -1.0]}\n", "positive"),
+    "wrong shape": (
+        "kind: iterated\nsweep: {init_k: [[0.0, 0.1, 0.2]]}\n",
+        "[low, high]",
+    ),
+    "unequal zip": (
+        "kind: iterated\nsweep_mode: zip\n"
+        "sweep: {init_sigma: [0.1], gamma: [0.9, 0.95]}\n",
+        "equal length",
+    ),
+    "too many points": (
+        "kind: iterated\nmax_sweep_points: 3\nsweep: {init_sigma: [0.1, 0.2], "
+        "gamma: [0.9, 0.95]}\n",
+        "max_sweep_points",
+    ),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_sweeps_name_file_and_key(tmp_path, case):
+    text, message = BAD[case]
+    config = _load(tmp_path, text)
+    with pytest.raises(ConfigError) as error:
+        sweep_points(config, str(tmp_path / "sweep.yaml"))
+    assert error.value.key.startswith("sweep")
+    assert "sweep.yaml" in str(error.value) and message in str(error.value)

@@ -9,26 +9,19 @@ Search", ECML PKDD 2009. The public API:
 * tasks: :class:`Plate` (Sec. 3.3) and :class:`Wam` (Sec. 4; imported on first
   use, since it loads MuJoCo and MJX);
 * the learning loop: :class:`R3Config`, :func:`hyperparams`, :func:`make_r3`
-  and :func:`make_train`.
+  and :func:`make_train`;
+* :func:`configure_cpu`: the XLA settings the ``r3jax run`` command uses on the
+  CPU, for scripts that want them (importing r3jax sets nothing).
 """
 
-from r3jax._xla import (
-    ensure_cpu_flags,
-    prefer_fast_cpu_compiles,
-    quiet_cpu_cache_warnings,
-)
-
-# Before JAX loads: these settings are read when its backend starts.
-quiet_cpu_cache_warnings()
-ensure_cpu_flags()
-prefer_fast_cpu_compiles()
-
-from r3jax.core.aiw import aiw_fit  # noqa: E402
-from r3jax.core.iwcv import iwcv_scores, stratified_folds  # noqa: E402
-from r3jax.core.policy import GaussianPolicy  # noqa: E402
-from r3jax.learn.r3 import R3Config, hyperparams, make_r3, make_train  # noqa: E402
-from r3jax.learn.rollout import expected_return  # noqa: E402
-from r3jax.tasks.plate import Plate  # noqa: E402
+# First, so that it sees the environment as the user left it, before JAX loads.
+from r3jax._xla import configure_cpu
+from r3jax.core.aiw import aiw_fit
+from r3jax.core.iwcv import iwcv_scores, stratified_folds
+from r3jax.core.policy import GaussianPolicy
+from r3jax.learn.r3 import R3Config, hyperparams, make_r3, make_train
+from r3jax.learn.rollout import expected_return
+from r3jax.tasks.plate import Plate
 
 __all__ = [
     "aiw_fit",
@@ -42,6 +35,7 @@ __all__ = [
     "hyperparams",
     "make_r3",
     "make_train",
+    "configure_cpu",
 ]
 
 

@@ -6,6 +6,10 @@ chain's ``mjx.kinematics`` took 93 ms with them and 0.5 ms with
 ``--xla_cpu_use_fusion_emitters=false`` (shared/DESIGN-NOTES.md). XLA reads
 ``XLA_FLAGS`` once, when JAX starts its backend (the first computation or device
 query, not ``import jax``), so the flag has to be in the environment before that.
+
+Importing r3jax changes none of these settings. :func:`configure_cpu` applies
+all of them, for code that opts in (the ``r3jax run`` command and the tests
+do); importing :mod:`r3jax.tasks.wam` applies the MJX flag alone.
 """
 
 import importlib.util
@@ -14,8 +18,18 @@ import sys
 import warnings
 
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
-_FLAG_NAME = CPU_FLAG.split("=")[0]
-_warned = False
+COMPILE_FLAG = "--xla_backend_optimization_level=2"
+LOG_LEVEL_VAR = "TF_CPP_MIN_LOG_LEVEL"
+QUIET_LOG_LEVEL = "3"
+# ``import jax`` sets TF_CPP_MIN_LOG_LEVEL to this when it is unset.
+_JAX_DEFAULT_LOG_LEVEL = "1"
+_UNKNOWN = object()
+# TF_CPP_MIN_LOG_LEVEL as the user left it, read while JAX is not loaded yet
+# (``import r3jax`` imports this module first); _UNKNOWN when JAX came first.
+_log_level_before_jax = (
+    os.environ.get(LOG_LEVEL_VAR) if "jax" not in sys.modules else _UNKNOWN
+)
+_warned: set[str] = set()
 
 
 def _backend_started() -> bool | None:
@@ -38,6 +52,59 @@ def _backend_started() -> bool | None:
     return None if backends is None else len(backends) > 0
 
 
+def _accelerator_plugin_installed() -> bool:
+    # GPU and TPU support arrives as JAX plugins (the jax_plugins namespace)
+    # or as libtpu.
+    return any(importlib.util.find_spec(name) for name in ("jax_plugins", "libtpu"))
+
+
+#: What is lost when a flag misses the backend's start, for the warning.
+_CONSEQUENCES = {
+    CPU_FLAG: "MJX kinematic chains (the Barrett WAM task) will run about 100x "
+    "slower on the CPU",
+    COMPILE_FLAG: "CPU compiles will use XLA's slower default, LLVM -O3",
+}
+
+
+def _warn_too_late(flags: list[str], started: bool | None, stacklevel: int) -> None:
+    """Warn, once per flag, that ``flags`` can no longer take effect."""
+    flags = [flag for flag in flags if flag not in _warned]
+    if not flags:
+        return
+    _warned.update(flags)
+    state = "has already started" if started else "may have started"
+    wanted = " ".join(flags)
+    warnings.warn(
+        f"The JAX backend {state} without XLA_FLAGS={wanted}; "
+        + "; ".join(_CONSEQUENCES[flag] for flag in flags)
+        + ". Set the flags in the environment before starting Python (export "
+        f"XLA_FLAGS='{wanted}'), or call r3jax.configure_cpu() before the first "
+        "JAX computation.",
+        RuntimeWarning,
+        stacklevel=stacklevel + 1,
+    )
+
+
+def _add_flag(flag: str, *, cpu_only: bool = False) -> tuple[bool, bool]:
+    """Append ``flag`` to ``XLA_FLAGS`` unless it is set or it is too late.
+
+    A value the user set for the same option is left alone. Returns ``(in
+    effect, too late)``: whether the flag is (or will be) in effect, and
+    whether it is not because the backend has (or may have) started.
+    ``cpu_only`` skips the flag when an accelerator plugin is installed.
+    """
+    name = flag.split("=")[0]
+    flags = os.environ.get("XLA_FLAGS", "")
+    if name in flags:
+        return flag in flags.split(), False
+    if cpu_only and _accelerator_plugin_installed():
+        return False, False
+    if _backend_started() is not False:
+        return False, True
+    os.environ["XLA_FLAGS"] = f"{flags} {flag}".strip()
+    return True, False
+
+
 def ensure_cpu_flags() -> bool:
     """Put ``--xla_cpu_use_fusion_emitters=false`` into ``XLA_FLAGS`` in time.
 
@@ -50,51 +117,55 @@ def ensure_cpu_flags() -> bool:
     Returns:
         True when the flag is (or will be) in effect, False otherwise.
     """
-    global _warned
-    flags = os.environ.get("XLA_FLAGS", "")
-    if _FLAG_NAME in flags:
-        return CPU_FLAG in flags.split()
-    started = _backend_started()
-    if started is False:
-        os.environ["XLA_FLAGS"] = f"{flags} {CPU_FLAG}".strip()
+    in_effect, too_late = _add_flag(CPU_FLAG)
+    if too_late:
+        _warn_too_late([CPU_FLAG], _backend_started(), stacklevel=2)
+    return in_effect
+
+
+def _user_chose_log_level() -> bool:
+    level = os.environ.get(LOG_LEVEL_VAR)
+    if level is None:
+        return False
+    if level != _JAX_DEFAULT_LOG_LEVEL:
         return True
-    if not _warned:
-        _warned = True
-        state = "has already started" if started else "may have started"
-        warnings.warn(
-            f"The JAX backend {state} without XLA_FLAGS={CPU_FLAG}; MJX "
-            "kinematic chains (the Barrett WAM task) will run about 100x slower "
-            "on the CPU. Set the flag in the environment before starting Python "
-            f"(export XLA_FLAGS='{CPU_FLAG}'), or import r3jax before the first "
-            "JAX computation.",
-            RuntimeWarning,
-            stacklevel=2,
-        )
-    return False
+    # "1" is also what ``import jax`` writes there when the variable is unset:
+    # it is the user's only if it was there before JAX loaded.
+    return _log_level_before_jax not in (None, _UNKNOWN)
 
 
-def quiet_cpu_cache_warnings() -> None:
-    """Hide XLA's C++ error log unless the user chose a level, before JAX loads.
+def quiet_cpu_cache_warnings() -> bool:
+    """Hide XLA's C++ log below FATAL, unless the user chose a level.
 
     With JAX's persistent compilation cache on (the runner's default), every
     load of a cached CPU executable logs a screen-long "Target machine feature
     +prefer-no-gather is not supported" error although the entry was compiled
     on the same machine: the loader counts LLVM tuning preferences as ISA
-    features (openxla/xla#44565). The entry is used all the same. The level is
-    read when jaxlib loads, so this only acts while ``jax`` is not imported
-    yet; set ``TF_CPP_MIN_LOG_LEVEL`` (e.g. to 0) to see XLA's C++ log again.
+    features (openxla/xla#44565). The entry is used all the same.
+
+    Before JAX loads, this sets ``TF_CPP_MIN_LOG_LEVEL=3`` unless the variable
+    is set. Afterwards the variable has been read already (and ``import jax``
+    sets it to 1 when unset), so this sets XLA's level directly, through
+    jaxlib's ``absl_set_min_log_level``, unless the user had set the variable
+    before JAX loaded (or to anything but 1); the variable is updated to match.
+    Set ``TF_CPP_MIN_LOG_LEVEL`` (e.g. to 0) to see XLA's C++ log again.
+
+    Returns:
+        True when the quiet level is (or will be) in effect.
     """
     if "jax" not in sys.modules:
-        os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+        os.environ.setdefault(LOG_LEVEL_VAR, QUIET_LOG_LEVEL)
+        return os.environ[LOG_LEVEL_VAR] == QUIET_LOG_LEVEL
+    if _user_chose_log_level():
+        return os.environ[LOG_LEVEL_VAR] == QUIET_LOG_LEVEL
+    try:
+        from jax._src.lib import utils
 
-
-COMPILE_FLAG = "--xla_backend_optimization_level=2"
-
-
-def _accelerator_plugin_installed() -> bool:
-    # GPU and TPU support arrives as JAX plugins (the jax_plugins namespace)
-    # or as libtpu.
-    return any(importlib.util.find_spec(name) for name in ("jax_plugins", "libtpu"))
+        utils.absl_set_min_log_level(int(QUIET_LOG_LEVEL))
+    except Exception:  # noqa: BLE001  (a jaxlib without it: leave the log as is)
+        return False
+    os.environ[LOG_LEVEL_VAR] = QUIET_LOG_LEVEL
+    return True
 
 
 def prefer_fast_cpu_compiles() -> bool:
@@ -111,10 +182,42 @@ def prefer_fast_cpu_compiles() -> bool:
     Returns:
         True when the flag is (or will be) in effect.
     """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_backend_optimization_level" in flags:
-        return COMPILE_FLAG in flags.split()
-    if _backend_started() is not False or _accelerator_plugin_installed():
-        return False
-    os.environ["XLA_FLAGS"] = f"{flags} {COMPILE_FLAG}".strip()
-    return True
+    return _add_flag(COMPILE_FLAG, cpu_only=True)[0]
+
+
+def configure_cpu() -> dict[str, bool]:
+    """Apply r3jax's CPU settings; call it before the first JAX computation.
+
+    ``import r3jax`` changes no global setting. Research code that wants what
+    ``r3jax run`` uses calls this once, early:
+
+    * ``--xla_cpu_use_fusion_emitters=false`` in ``XLA_FLAGS``
+      (:func:`ensure_cpu_flags`), which MJX needs on the CPU;
+    * ``--xla_backend_optimization_level=2`` in ``XLA_FLAGS``
+      (:func:`prefer_fast_cpu_compiles`): faster compiles for slightly slower
+      code, on CPU-only machines;
+    * XLA's C++ log quietened (:func:`quiet_cpu_cache_warnings`), which hides
+      a spurious error on every load from the persistent compilation cache.
+
+    Settings the user made (a flag in ``XLA_FLAGS``, a ``TF_CPP_MIN_LOG_LEVEL``)
+    win. The flags are read when JAX starts its backend: called after that,
+    this warns once, saying what to do, and the flags do not take effect.
+
+    Returns:
+        ``{"no_fusion_emitters": bool, "llvm_o2": bool, "quiet_log": bool}``:
+        which settings are (or will be) in effect.
+    """
+    fusion, fusion_late = _add_flag(CPU_FLAG)
+    fast, fast_late = _add_flag(COMPILE_FLAG, cpu_only=True)
+    late = [
+        flag
+        for flag, too_late in ((CPU_FLAG, fusion_late), (COMPILE_FLAG, fast_late))
+        if too_late
+    ]
+    if late:
+        _warn_too_late(late, _backend_started(), stacklevel=2)
+    return {
+        "no_fusion_emitters": fusion,
+        "llvm_o2": fast,
+        "quiet_log": quiet_cpu_cache_warnings(),
+    }

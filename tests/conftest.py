@@ -4,6 +4,12 @@ import jax
 import numpy as np
 import pytest
 
+import r3jax
+
+# Before any test computes (XLA reads its flags when the backend starts): the
+# suite compiles many programs, so it uses the CPU settings of ``r3jax run``.
+r3jax.configure_cpu()
+
 
 @pytest.fixture
 def x64():

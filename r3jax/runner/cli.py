@@ -12,6 +12,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from r3jax import configure_cpu
 from r3jax.runner.config import ConfigError, load, to_mapping
 from r3jax.runner.store import RunDirectory, RunDirectoryError
 
@@ -99,13 +100,13 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
 
 def run(args) -> int:
     start = time.perf_counter()
+    # Before anything starts JAX's backend: the XLA flags, the distributed
+    # runtime and the number of CPU devices are all read then.
+    configure_cpu()
     overrides = tuple(args.set) + ((f"devices={args.devices}",) if args.devices else ())
     config = load(args.config, overrides)
     resolved = to_mapping(config)
 
-    # Before anything starts JAX's backend: the XLA flags (import r3jax), the
-    # distributed runtime and the number of CPU devices are all read then.
-    import r3jax  # noqa: F401
     from r3jax.runner import experiments, parallel, plots, summary
 
     num_processes = parallel.initialize_distributed(

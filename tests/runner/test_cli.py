@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from r3jax._xla import _accelerator_plugin_installed
 from r3jax.runner import cli, experiments
 
 REPO = Path(__file__).parents[2]
@@ -267,3 +268,35 @@ def test_traced_programs_are_stored_and_reused(fig6_run, cache_dir, run, tmp_pat
     first, second = _arrays(out), _arrays(tmp_path / "from-store")
     for key in first:
         np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+
+
+def test_the_command_applies_the_cpu_settings_itself(tmp_path):
+    """``r3jax run`` calls ``r3jax.configure_cpu()`` before it reads the config
+    (``import r3jax`` sets nothing): XLA_FLAGS and the log level are set even
+    when the config is then refused."""
+    code = (
+        "import json, os\n"
+        "from r3jax.runner import cli\n"
+        "status = cli.main(['run', 'missing.yaml'])\n"
+        "names = ('XLA_FLAGS', 'TF_CPP_MIN_LOG_LEVEL')\n"
+        "print(json.dumps([status, *(os.environ.get(name) for name in names)]))\n"
+    )
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if k not in ("XLA_FLAGS", "TF_CPP_MIN_LOG_LEVEL")
+    }
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=dict(env, PYTHONPATH=str(REPO)),
+        cwd=tmp_path,
+        timeout=120,
+    )
+    status, flags, log_level = json.loads(done.stdout.splitlines()[-1])
+    assert status == 2, done.stderr
+    assert "--xla_cpu_use_fusion_emitters=false" in flags.split()
+    if not _accelerator_plugin_installed():
+        assert "--xla_backend_optimization_level=2" in flags.split()
+    assert log_level == "3"

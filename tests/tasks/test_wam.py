@@ -406,7 +406,7 @@ def test_xla_flag_is_set_before_the_backend_starts():
         jax.numpy.ones(1).block_until_ready()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            # Importing r3jax calls ensure_cpu_flags() already.
+            # The first call warns, the second stays silent.
             from r3jax._xla import ensure_cpu_flags
             assert not ensure_cpu_flags()
             assert not ensure_cpu_flags()

@@ -40,11 +40,12 @@ import os
 import threading
 import time
 
-from r3jax._xla import ensure_cpu_flags
+import r3jax
 
-ensure_cpu_flags()
+# The CPU settings of ``r3jax run`` (MJX's flag among them), before JAX starts.
+r3jax.configure_cpu()
 
-import jax  # noqa: E402  (the XLA flag and device count precede JAX's backend)
+import jax  # noqa: E402  (the device count precedes JAX's backend)
 
 jax.config.update("jax_num_cpu_devices", 2)
 

@@ -50,15 +50,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import r3jax  # noqa: F401  (XLA flags and log level before JAX starts)
-
-# isort: split
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import numpy_r3
 
+import r3jax
 from r3jax.learn.r3 import make_r3
 from r3jax.runner.cli import enable_compilation_cache
 from r3jax.runner.config import load
@@ -71,6 +68,10 @@ from r3jax.runner.experiments import (
     with_key_data,
 )
 from r3jax.runner.parallel import place, trial_mesh
+
+# The CPU settings of ``r3jax run``, before JAX starts its backend (importing
+# r3jax sets none of them).
+r3jax.configure_cpu()
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "configs" / "fig6.yaml"

@@ -29,21 +29,22 @@ import tempfile
 import time
 from pathlib import Path
 
-import r3jax  # noqa: F401  (XLA flags and log level before JAX starts)
-
-# isort: split
-
 import jax
 import matplotlib
 import matplotlib.ticker
 import numpy as np
 
+import r3jax
 from r3jax.learn.r3 import R3Config, make_r3
 from r3jax.runner.config import load
 from r3jax.runner.experiments import make_task, scenario_hyperparams, trial_keys
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+
+# The CPU settings of ``r3jax run``, before JAX starts its backend (importing
+# r3jax sets none of them).
+r3jax.configure_cpu()
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE.parent / "configs" / "fig6.yaml"

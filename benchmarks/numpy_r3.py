@@ -10,7 +10,7 @@ scenario and RWR iteration ``L`` (Secs. 2.4-3.2):
    fixed evaluation states and noise (common random numbers), the return
    accumulated on the fly;
 2. collect ``D^L``: ``M`` recorded episodes of ``N`` steps, plate dynamics with
-   the drawn action clipped to ``|a| <= pi/4`` (DESIGN-NOTES item 6); per
+   the drawn action clipped to ``|a| <= pi/4`` (docs/design.md, D6); per
    episode the sufficient statistics ``[vec(sum phi phi^T), sum a phi,
    sum a^2, N]`` (one row of a matrix ``Z``), the return ``R(d)``, the clamped
    Eq. (9) weight ``R'(d)`` and ``log P(d; theta_L)``;
@@ -19,7 +19,7 @@ scenario and RWR iteration ``L`` (Secs. 2.4-3.2):
    folds from weighted sums ``c @ Z`` with ``c`` formed in log space, then the
    validation episodes' importance weights ``P(d; theta_k(nu)) / P(d;
    theta_l)``, scored with the ``pooled``, ``stable`` or ``ordinary``
-   normaliser (DESIGN-NOTES items 1-3); ``nu_hat`` by r3jax's tie rule;
+   normaliser (docs/design.md, D1-D3); ``nu_hat`` by r3jax's tie rule (D12);
 4. ``theta_{L+1} = AIW(nu)`` on all ``L M`` episodes, with the same ridge and
    ``sigma`` floor as ``r3jax.core.aiw``, and Kish's effective sample size.
 

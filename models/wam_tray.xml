@@ -2,14 +2,15 @@
 Barrett WAM (7 DoF) hanging from the ceiling with a circular tray and a ball:
 the arm task of Hachiya, Peters and Sugiyama (2009), Sec. 4.
 
-Written by hand from the published DH and inertia table quoted in
-shared/DESIGN-NOTES.md (libbarrett wam7w.conf). Every link body's frame IS the
-standard-DH frame i (T_i = Rz(theta_i) Tz(d_i) Tx(a_i) Rx(alpha_i)), so each
-<inertial> is the table's row verbatim (centre of mass and inertia about it,
-in frame i). With eulerseq="zyx" a body's euler="theta 0 alpha" is
-Rz(theta) Rx(alpha) and its pos is Rz(theta) (a, 0, d). Joint i turns about
-z_{i-1}, which in frame i is the axis (0, sin alpha_i, cos alpha_i) through
-the point -(a_i, d_i sin alpha_i, d_i cos alpha_i); its angle is theta_i.
+Written by hand from Barrett's published DH and inertia table (libbarrett
+config/wam7w.conf; reproduced in docs/design.md, D15). Every link body's
+frame IS the standard-DH frame i (T_i = Rz(theta_i) Tz(d_i) Tx(a_i)
+Rx(alpha_i)), so each <inertial> is the table's row verbatim (centre of
+mass and inertia about it, in frame i). With eulerseq="zyx" a body's
+euler="theta 0 alpha" is Rz(theta) Rx(alpha) and its pos is
+Rz(theta) (a, 0, d). Joint i turns about z_{i-1}, which in frame i is the
+axis (0, sin alpha_i, cos alpha_i) through the point
+-(a_i, d_i sin alpha_i, d_i cos alpha_i); its angle is theta_i.
 
 Only two joints move (paper: "we control only two degrees of freedom: the
 wrist angle and the elbow angle; all the remaining joints are fixed"):
@@ -58,7 +59,7 @@ friction (condim 6 would add solver rows). Every geom has contype =
 conaffinity = 0, so no other pair is ever tested.
 
 Actuators: <position kp="20" kv="1"> is tau = 20 (a - q) - 1 qdot, the
-stable reading of the paper's PD law (DESIGN-NOTES item 10); ctrlrange is
+stable reading of the paper's PD law (docs/design.md, D10); ctrlrange is
 the joint range and forcerange the published torque limit (15 / 5 Nm).
 gravcomp="1" on every arm body, as the paper's simulator compensated gravity.
 The joints are not limited (limit rows would cost MJX solver work every step

@@ -67,7 +67,8 @@ def iwcv_scores(
     normalizer,
     mask=None,
 ):
-    """K-fold IWCV of Sec. 3.2 with the fitted policy's weight (DESIGN-NOTES 1)."""
+    """K-fold IWCV of Sec. 3.2 with the fitted policy's weight (docs/design.md,
+    D1)."""
     num_episodes = len(returns_fit)
     if mask is None:
         mask = np.ones(num_episodes, bool)

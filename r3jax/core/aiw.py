@@ -9,15 +9,15 @@ AIW with flattening parameter ``nu`` in [0, 1] sets ``c_d = R'(d) w(d)^nu`` and
 
 ``nu = 0`` is NIW (no importance weight), ``nu = 1`` is IW.
 
-Numerics (DESIGN-NOTES item 5): ``c_d`` is formed in log space,
+Numerics (docs/design.md, D5): ``c_d`` is formed in log space,
 ``log c_d = log R'(d) + nu log w(d)``, and the maximum over the used episodes
 is subtracted before exponentiating. Both ratios above are homogeneous of
 degree zero in ``c``, so this is exact: a common scale of ``R'`` or of ``w``
 changes nothing. The Gram matrix gets a ridge of ``16 eps * trace / b`` (scale-
 free too; ``eps`` is the dtype's machine epsilon) plus a tiny absolute term,
 so a degenerate or empty Gram matrix yields finite gains (``k = 0`` when
-nothing is weighted). ``sigma`` is floored at ``sigma_floor`` (DESIGN-NOTES
-item 7): without a floor RWR can collapse ``sigma`` to zero, after which the
+nothing is weighted). ``sigma`` is floored at ``sigma_floor`` (docs/design.md,
+D7): without a floor RWR can collapse ``sigma`` to zero, after which the
 importance weights of every older episode under-flow and the policy stops
 exploring.
 """

@@ -5,13 +5,13 @@ of every dataset ``D^l`` (:func:`stratified_folds`). For each candidate ``nu``
 and fold ``k``, AIW(nu) is fitted on the other folds, giving
 ``theta_{L+1,k}(nu)``, and its expected return is estimated on fold ``k`` with
 the importance weight of the *fitted* policy against the policy that generated
-each validation episode (DESIGN-NOTES item 1),
+each validation episode (docs/design.md, D1),
 
     w(d) = P(d; theta_{L+1,k}(nu)) / P(d; theta_l),
     J_k(nu) = (1 / eta_k) sum_{d in fold k} R(d) w(d),
 
-where ``R(d)`` is the untransformed return (item 3). The normaliser
-(item 2) is one of
+where ``R(d)`` is the untransformed return (D3). The normaliser
+(D2) is one of
 
 * ``"stable"`` (the paper's): ``eta_k = sum_{d in fold k} w(d)``, i.e. a
   self-normalised average inside each fold; ``J = mean_k J_k``. With a single
@@ -41,7 +41,7 @@ NORMALIZERS = ("stable", "ordinary", "pooled")
 
 
 def check_fold_layout(episodes_per_dataset: int, num_folds: int) -> None:
-    """Raise ``ValueError`` unless ``K >= 2`` divides ``M`` (DESIGN-NOTES item 8)."""
+    """Raise ``ValueError`` unless ``K >= 2`` divides ``M`` (docs/design.md, D8)."""
     if num_folds < 2:
         raise ValueError(f"IWCV needs K >= 2 folds, got K = {num_folds}")
     if episodes_per_dataset % num_folds:

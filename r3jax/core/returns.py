@@ -33,7 +33,7 @@ def transform_returns(
 
     The formula is positive only for ``R(d) < -offset``; at ``R(d) = -offset`` it
     diverges and above it turns negative, which would silently flip the sign of
-    an EM weight (DESIGN-NOTES item 4). We therefore clamp the return to at most
+    an EM weight (docs/design.md, D4). We therefore clamp the return to at most
     ``-2 * offset`` first, so that
 
         R'(d) = 1 / (offset - min(R(d), -2 * offset))   in (0, 1 / offset].

@@ -3,7 +3,7 @@
 Every key a config file may hold is a field below, with the type it must have
 and a default. Unknown keys, wrong types and out-of-range values raise
 :class:`ConfigError`, whose message names the file and the key. The keys that
-the paper leaves open (DESIGN-NOTES item 9) are documented at their fields.
+the paper leaves open (docs/design.md, D9) are documented at their fields.
 
 Two kinds of experiment:
 
@@ -53,7 +53,7 @@ class BaseConfig:
       nu_grid: IWCV candidates for ``nu``, each in [0, 1].
       normalizer: IWCV normaliser ``stable`` (the paper's), ``ordinary`` or
         ``pooled``. ``stable`` degenerates with one validation episode per
-        fold (DESIGN-NOTES item 2), so the shipped configs use ``pooled``.
+        fold (docs/design.md, D2), so the shipped configs use ``pooled``.
       eval_episodes: Monte Carlo episodes per estimate of the true expected
         return ``J(theta)`` (common random numbers across candidates).
       sigma_floor: lower bound on every learned ``sigma``.

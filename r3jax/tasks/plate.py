@@ -12,7 +12,7 @@ with f = 0.5, m = 3 kg, g = 9.8 m/s^2 and dt = 0.05 s. The reward is
 
 maximal (zero) when the ball rests at the centre. The plate angle lies in
 (-pi/4, pi/4): the sampled Gaussian action is clipped before it is applied,
-and the reward charges the angle actually applied (DESIGN-NOTES item 6); the
+and the reward charges the angle actually applied (docs/design.md, D6); the
 policy's likelihood still uses the action as drawn.
 
 The paper does not state the initial-state distribution P_1. We draw

@@ -8,7 +8,8 @@ hanging upside down from the ceiling, with a circular tray on its tool plate and
 a free ball on the tray. Two joints move; the others are welded at fixed angles
 (J1 = J2 = J3 = 0, J6 = 1.57, J7 = 0), which puts the upper arm straight down,
 the forearm horizontal at ``alpha_pitch = 0`` and the tray facing up. The XML's
-header documents the geometry; the choices in short:
+header documents the geometry; the choices in short (each one, and why, in
+docs/design.md, D14-D18):
 
 * **Joints.** Pitch is the elbow J4 with ``q4 = alpha_pitch + pi/2`` (the
   paper's footnote: "the angle of elbow alpha_pitch is offset by pi/2"); roll is

@@ -34,7 +34,7 @@ STEPS = 400  # the paper's 4 s episodes
 # Rows of the shared batch of episodes (see `episodes`).
 STABLE_NOISY, STABLE, OPEN_LOOP, OPEN_LOOP_2 = range(4)
 
-# Barrett's published table (shared/DESIGN-NOTES.md): mass, COM, inertia.
+# Barrett's published table (docs/design.md, D15): mass, COM, inertia.
 WAM_LINKS = {
     "link1": (10.7677, (-0.00443, 0.12189, -0.00066),
               (0.13488, 0.11328, 0.09046, -0.00213, -0.00012, 0.00069)),

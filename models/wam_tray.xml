@@ -66,9 +66,8 @@ The joints are not limited (limit rows would cost MJX solver work every step
 whether active or not); ctrlrange keeps the targets inside the joint range.
 
 Solver: 2 ms steps, implicitfast, Newton with iterations="2"
-ls_iterations="4" (MuJoCo's default tolerance); r3jax/tasks/wam.py's
-docstring gives the measured accuracy and speed of these settings and of the
-alternatives.
+ls_iterations="4" (MuJoCo's default tolerance); benchmarks/README.md gives
+the measured accuracy and speed of these settings and of the alternatives.
 -->
 <mujoco model="wam_tray">
   <compiler angle="radian" eulerseq="zyx" autolimits="true" fusestatic="true"/>

@@ -1,11 +1,12 @@
 """XLA settings for the CPU: what MJX needs, and faster compiles.
 
-XLA's CPU "fusion emitters" make the compiled cost of an MJX kinematic chain grow
-roughly exponentially with its length: on this project's 2-core machines a 7-joint
-chain's ``mjx.kinematics`` took 93 ms with them and 0.5 ms with
-``--xla_cpu_use_fusion_emitters=false`` (shared/DESIGN-NOTES.md). XLA reads
-``XLA_FLAGS`` once, when JAX starts its backend (the first computation or device
-query, not ``import jax``), so the flag has to be in the environment before that.
+XLA's CPU "fusion emitters" make the compiled cost of an MJX kinematic chain
+grow roughly exponentially with its length, so the Barrett WAM task needs
+``--xla_cpu_use_fusion_emitters=false``; LLVM -O2 instead of XLA's default -O3
+makes r3jax's CPU compiles faster at a small cost in run time (numbers for
+both in benchmarks/README.md). XLA reads ``XLA_FLAGS`` once, when JAX starts
+its backend (the first computation or device query, not ``import jax``), so
+the flags have to be in the environment before that.
 
 Importing r3jax changes none of these settings. :func:`configure_cpu` applies
 all of them, for code that opts in (the ``r3jax run`` command and the tests
@@ -171,13 +172,12 @@ def quiet_cpu_cache_warnings() -> bool:
 def prefer_fast_cpu_compiles() -> bool:
     """Let XLA's CPU backend optimise with LLVM -O2 instead of -O3.
 
-    Measured on this project's 2-core CPU for one Fig. 6 cell (M = 20, 20
-    trials, 3 scenarios; ``python benchmarks/plate_sweep.py``): XLA's compile
-    falls from 2.4 s to 1.1 s, the run grows by about 5 %, and every choice of
-    nu in the Fig. 6 sweep stays the same (returns move by float rounding,
-    below 4e-5). Skipped when ``XLA_FLAGS`` already sets the level, when the
-    backend has started, and when an accelerator plugin is installed (the flag
-    is global and would apply to the GPU's code generator too).
+    For r3jax's programs XLA then compiles much faster, the compiled code runs
+    a little slower, and the choices of nu in the Fig. 6 sweep stay the same
+    (returns move by float rounding; benchmarks/README.md has the numbers).
+    Skipped when ``XLA_FLAGS`` already sets the level, when the backend has
+    started, and when an accelerator plugin is installed (the flag is global
+    and would apply to the GPU's code generator too).
 
     Returns:
         True when the flag is (or will be) in effect.

@@ -73,10 +73,9 @@ def solve_spd(matrix: jax.Array, rhs: jax.Array) -> jax.Array:
     For the handful of features a linear policy has, an unrolled Cholesky
     factorisation written in elementwise ``jnp`` ops is far cheaper to lower,
     compile and run (inside ``vmap`` over nu, folds, trials and scenarios) than
-    LAPACK's pivoted LU behind ``jnp.linalg.solve``: measured on this project's
-    CPU, 0.05 ms instead of 0.7 ms for 3,300 2 x 2 systems, and 0.4 s less
-    lowering per sweep cell. The ridge of :func:`solve_weighted_stats` keeps
-    the matrix positive definite.
+    LAPACK's pivoted LU behind ``jnp.linalg.solve`` (benchmarks/README.md has
+    the numbers). The ridge of :func:`solve_weighted_stats` keeps the matrix
+    positive definite.
     """
     size = matrix.shape[-1]
     if size > UNROLLED_SOLVE_MAX_FEATURES:

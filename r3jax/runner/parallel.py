@@ -183,8 +183,8 @@ def concurrent_cells(mesh: Mesh, pending: int) -> int:
     same order everywhere, and an accelerator runs one program at a time).
 
     On the CPU, one cell's Python tracing then overlaps the other's XLA compile
-    (which releases the GIL): the cold Fig. 6 sweep on two cores took 6.0 s
-    instead of 6.4-6.8 s, with bitwise the same arrays.
+    (which releases the GIL), which shortens a cold sweep without changing a
+    bit of its arrays (benchmarks/README.md has the numbers).
     """
     if jax.process_count() > 1:
         return 1

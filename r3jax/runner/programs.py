@@ -1,11 +1,10 @@
 """A cache of traced programs, so that a warm run skips Python tracing.
 
 JAX's persistent compilation cache skips XLA's compile on a warm run, but not
-the Python tracing and lowering in front of it, which for a Fig. 6 cell costs
-about 0.7 s (a warm ``r3jax run configs/fig6.yaml`` spent 1.4 of its 4.2 s
-there, ``benchmarks/plate_sweep.py``). This cache stores each cell's lowered
-program with ``jax.export`` and, on the next run, compiles the stored program
-directly.
+the Python tracing and lowering in front of it, which is then a large part of
+the run's time (benchmarks/README.md has the numbers). This cache stores each
+cell's lowered program with ``jax.export`` and, on the next run, compiles the
+stored program directly.
 
 The key is a hash of everything that determines a program: r3jax's own source
 files and models, the versions of JAX, jaxlib, MuJoCo, MJX and NumPy, the

@@ -21,8 +21,8 @@ docs/design.md, D14-D18):
   limits (15 Nm elbow, 5 Nm wrist), with gravity compensation on the arm (not
   the ball). No armature or joint damping (not published). The effective
   inertias at the start pose are 0.170 kg m^2 (elbow) and 0.0086 kg m^2
-  (wrist), so the elbow loop is underdamped and the wrist loop overdamped; see
-  "Measured" below.
+  (wrist), so the elbow loop is underdamped and the wrist loop overdamped
+  (their step responses are in benchmarks/README.md).
 * **Tray.** Rim radius ``R = 0.15`` m (not stated in the paper; the initial
   ball lies 0.064-0.106 m from the centre), 10 mm thick, 0.5 kg. Its collision
   geom is a thin box of half-size ``R``: its inscribed circle is the rim.
@@ -76,54 +76,9 @@ quadratic cost of any state a ball leaving the rim at up to 0.97 m/s with
 The physics keeps running (the ball falls freely; no geom but the tray
 collides), so shapes stay static under ``jit`` and ``vmap``.
 
-Measured
---------
-On this project's 2-core CPU machine (float32 MJX 3.17, float64 MuJoCo 4.0.1).
-"test X" is ``pytest tests/tasks/test_wam.py -k X``; "bench" is
-``python benchmarks/arm_rollout.py``, "sweep" is the same with
-``--sweep --steps 200``. Other jobs shared the machine at times, so the
-throughputs carry some 10-20 % of noise.
-
-* **MJX = native MuJoCo.** Same initial state, same 100 actions: the ball
-  positions differ by at most 0.76 um (test native; it asserts < 1 mm).
-  Against a *converged* native solve (100 Newton iterations, tolerance 1e-12)
-  the 2-iteration solver drifts by 27-180 um over 100 steps (bench, sweep).
-* **PD step of 0.1 rad** without payload (test pd): elbow 10-90 % rise
-  0.12 s, overshoot 41 %, within 5 % after 0.98 s; wrist rise 0.088 s,
-  overshoot 0.3 %, within 5 % after 0.12 s; steady-state error < 5e-4 rad.
-  With the ball on the tray its weight bends the elbow a little under
-  ``kp = 20``; a P feedback on ``x_pitch`` therefore settles the ball some
-  centimetres off-centre, where the tray is level.
-* **Physics sanity** (tests open_loop, stabilising): holding the initial
-  tilt, the ball leaves the tray after 57-58 steps (0.6 s);
-  ``STABILISING_GAINS`` (with or without ``sigma = 0.05`` exploration
-  noise) keep it on for all 400 steps, at most 0.086 m from the centre.
-* **Solver settings** (sweep, batch 150; steps/s relative to the MJCF's;
-  ball gap to the converged native solve over 100 steps)::
-
-      MJCF (implicitfast, Newton, 2 it, 4 ls)   1.00   2.7e-05 m
-      tolerance 1e-6 (MuJoCo's is 1e-8)         0.99   2.7e-05 m
-      iterations 1                              1.33   1.8e-03 m
-      iterations 1, ls_iterations 8             1.24   1.8e-03 m
-      ls_iterations 2                           1.04   2.7e-05 m
-      Euler integrator                          1.00   2.1e-04 m
-      elliptic friction cone                    0.65   6.1e-07 m
-      CG solver, 4 iterations                   1.09   6.5e-04 m
-
-  One Newton iteration is a third faster but drifts by 1.8 mm; implicitfast
-  costs nothing over Euler and is eight times closer to the converged solve.
-* **Throughput** (bench; physics steps per second, closed loop, 400 policy
-  steps per episode; native = ``mujoco.rollout`` on 2 threads; machine
-  quiet)::
-
-      batch          1        16        64       150
-      MJX       29,161    89,855   167,414   179,568
-      native    39,365   188,532   321,983   397,754
-      ratio       0.74      0.48      0.52      0.45
-
-  (with r3jax's LLVM -O2 CPU setting, ``r3jax._xla``). Sharding the batch
-  over two CPU devices did not help (178k at batch 150). Compiling one MJX
-  episode program takes 5-7 s.
+Measured accuracy against native MuJoCo, the PD loops' step responses, the
+solver sweep behind the settings above and the throughput are in
+benchmarks/README.md.
 """
 
 from importlib import resources

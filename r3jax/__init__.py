@@ -9,7 +9,9 @@ Search", ECML PKDD 2009. The public API:
 * tasks: :class:`Plate` (Sec. 3.3) and :class:`Wam` (Sec. 4; imported on first
   use, since it loads MuJoCo and MJX);
 * the learning loop: :class:`R3Config`, :func:`hyperparams`, :func:`make_r3`
-  and :func:`make_train`.
+  and :func:`make_train`;
+* :func:`configure_cpu`: the XLA settings the ``r3jax run`` command uses on the
+  CPU, for scripts that want them (importing r3jax sets nothing).
 
 For writing a task or an improver, the submodules are the namespace:
 :mod:`r3jax.tasks` (the protocol, ``make``, ``register``), :mod:`r3jax.learn`
@@ -18,24 +20,17 @@ For writing a task or an improver, the submodules are the namespace:
 ``select_nu``, ``episode_stats``, ...).
 """
 
-from r3jax._xla import (
-    ensure_cpu_flags,
-    prefer_fast_cpu_compiles,
-    quiet_cpu_cache_warnings,
-)
+# First, so that it sees the environment as the user left it, before JAX loads.
+from r3jax._xla import configure_cpu
 
-# Before JAX loads: these settings are read when its backend starts.
-quiet_cpu_cache_warnings()
-ensure_cpu_flags()
-prefer_fast_cpu_compiles()
-
-from r3jax import core, learn, tasks  # noqa: E402
-from r3jax.core.aiw import aiw_fit  # noqa: E402
-from r3jax.core.iwcv import iwcv_scores, stratified_folds  # noqa: E402
-from r3jax.core.policy import GaussianPolicy  # noqa: E402
-from r3jax.learn.r3 import R3Config, hyperparams, make_r3, make_train  # noqa: E402
-from r3jax.learn.rollout import expected_return  # noqa: E402
-from r3jax.tasks.plate import Plate  # noqa: E402
+# isort: split
+from r3jax import core, learn, tasks
+from r3jax.core.aiw import aiw_fit
+from r3jax.core.iwcv import iwcv_scores, stratified_folds
+from r3jax.core.policy import GaussianPolicy
+from r3jax.learn.r3 import R3Config, hyperparams, make_r3, make_train
+from r3jax.learn.rollout import expected_return
+from r3jax.tasks.plate import Plate
 
 __all__ = [
     "core",
@@ -52,6 +47,7 @@ __all__ = [
     "hyperparams",
     "make_r3",
     "make_train",
+    "configure_cpu",
 ]
 
 

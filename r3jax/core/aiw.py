@@ -14,15 +14,15 @@ episodes of equal length.
 
 ``nu = 0`` is NIW (no importance weight), ``nu = 1`` is IW.
 
-Numerics (DESIGN-NOTES item 5): ``c_d`` is formed in log space,
+Numerics (docs/design.md, D5): ``c_d`` is formed in log space,
 ``log c_d = log R'(d) + nu log w(d)``, and the maximum over the used episodes
 is subtracted before exponentiating. Both ratios above are homogeneous of
 degree zero in ``c``, so this is exact: a common scale of ``R'`` or of ``w``
 changes nothing. The Gram matrix gets a ridge of ``16 eps * trace / b`` (scale-
 free too; ``eps`` is the dtype's machine epsilon) plus a tiny absolute term,
 so a degenerate or empty Gram matrix yields finite gains (``k = 0`` when
-nothing is weighted). ``sigma`` is floored at ``sigma_floor`` (DESIGN-NOTES
-item 7): without a floor RWR can collapse ``sigma`` to zero, after which the
+nothing is weighted). ``sigma`` is floored at ``sigma_floor`` (docs/design.md,
+D7): without a floor RWR can collapse ``sigma`` to zero, after which the
 importance weights of every older episode under-flow and the policy stops
 exploring.
 """
@@ -78,10 +78,9 @@ def solve_spd(matrix: jax.Array, rhs: jax.Array) -> jax.Array:
     For the handful of features a linear policy has, an unrolled Cholesky
     factorisation written in elementwise ``jnp`` ops is far cheaper to lower,
     compile and run (inside ``vmap`` over nu, folds, trials and scenarios) than
-    LAPACK's pivoted LU behind ``jnp.linalg.solve``: measured on this project's
-    CPU, 0.05 ms instead of 0.7 ms for 3,300 2 x 2 systems, and 0.4 s less
-    lowering per sweep cell. The ridge of :func:`solve_weighted_stats` keeps
-    the matrix positive definite.
+    LAPACK's pivoted LU behind ``jnp.linalg.solve`` (benchmarks/README.md has
+    the numbers). The ridge of :func:`solve_weighted_stats` keeps the matrix
+    positive definite.
     """
     size = matrix.shape[-1]
     if size > UNROLLED_SOLVE_MAX_FEATURES:

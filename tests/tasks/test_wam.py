@@ -36,7 +36,7 @@ STEPS = 400  # the paper's 4 s episodes
 # Rows of the shared batch of episodes (see `episodes`).
 STABLE_NOISY, STABLE, OPEN_LOOP, OPEN_LOOP_2 = range(4)
 
-# Barrett's published table (shared/DESIGN-NOTES.md): mass, COM, inertia.
+# Barrett's published table (docs/design.md, D15): mass, COM, inertia.
 WAM_LINKS = {
     "link1": (10.7677, (-0.00443, 0.12189, -0.00066),
               (0.13488, 0.11328, 0.09046, -0.00213, -0.00012, 0.00069)),
@@ -413,7 +413,7 @@ def test_xla_flag_is_set_before_the_backend_starts():
         jax.numpy.ones(1).block_until_ready()
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            # Importing r3jax calls ensure_cpu_flags() already.
+            # The first call warns, the second stays silent.
             from r3jax._xla import ensure_cpu_flags
             assert not ensure_cpu_flags()
             assert not ensure_cpu_flags()

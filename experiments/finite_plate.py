@@ -31,9 +31,8 @@ class FinitePlate:
         return FinitePlateParams(*map(jnp.asarray, FinitePlateParams()))
 
     def reset(self, key, params):
-        s = jax.random.uniform(
-            key, (2,), minval=params.init_low, maxval=params.init_high
-        )
+        low, high = params.init_low, params.init_high
+        s = jax.random.uniform(key, (2,), minval=low, maxval=high)
         return FinitePlateState(s[None], jnp.zeros(1), jnp.array(False))
 
     def step(self, state, action, params):

@@ -105,15 +105,14 @@ def plot(config, summary: dict, out_dir: Path) -> list[Path]:
                 ax.set_visible(False)
             fig.suptitle(f"{experiment} ({summary['task']}): {panel.title}")
         paths.append(_save(fig, out_dir / f"{experiment}_{panel.name}.png"))
-    keys = list(points[0])
-    if len(keys) == 2 and config.sweep_mode == "grid":
+    axes = summary.get("sweep_axes", [])
+    if len(axes) == 2 and config.sweep_mode == "grid":
         for name, title, mean, se in kind.heat_maps(config, summaries):
             paths.append(
                 _heat_map(
                     out_dir / f"{experiment}_heat_{name}.png",
                     f"{experiment}: {title}",
-                    points,
-                    keys,
+                    axes,
                     mean,
                     se,
                     trials,
@@ -122,32 +121,25 @@ def plot(config, summary: dict, out_dir: Path) -> list[Path]:
     return paths
 
 
-def _heat_map(path, title, points, keys, mean, se, trials) -> Path:
-    """A grid sweep's headline number over its two keys, annotated."""
-    rows = list(dict.fromkeys(_text(p[keys[0]]) for p in points))
-    cols = list(dict.fromkeys(_text(p[keys[1]]) for p in points))
-    grid = np.full((len(rows), len(cols)), np.nan)
-    notes = [[""] * len(cols) for _ in rows]
-    for i, point in enumerate(points):
-        r, c = rows.index(_text(point[keys[0]])), cols.index(_text(point[keys[1]]))
-        grid[r, c] = mean[i]
-        notes[r][c] = f"{mean[i]:.3g}" + ("" if se is None else f"\n±{se[i]:.2g}")
+def _heat_map(path, title, axes, mean, se, trials) -> Path:
+    """A grid sweep's headline number over its two axes, annotated.
+
+    Grid points are row-major over the axes: point ``i`` is row ``i // C``,
+    column ``i % C``.
+    """
+    (row_name, rows), (col_name, cols) = axes
+    grid = np.asarray(mean, float).reshape(len(rows), len(cols))
     fig, ax = plt.subplots(figsize=(1.3 * len(cols) + 2.5, 1.0 * len(rows) + 1.8))
     image = ax.imshow(grid, cmap="viridis", aspect="auto")
-    for r in range(len(rows)):
-        for c in range(len(cols)):
-            ax.text(
-                c, r, notes[r][c], ha="center", va="center", fontsize=7, color="white"
-            )
+    for i in range(grid.size):
+        r, c = divmod(i, len(cols))
+        note = f"{mean[i]:.3g}" + ("" if se is None else f"\n±{se[i]:.2g}")
+        ax.text(c, r, note, ha="center", va="center", fontsize=7, color="white")
     ax.set_xticks(range(len(cols)), cols, fontsize=7)
     ax.set_yticks(range(len(rows)), rows, fontsize=7)
-    ax.set_xlabel(keys[1].removeprefix("task_params."))
-    ax.set_ylabel(keys[0].removeprefix("task_params."))
+    ax.set_xlabel(col_name.removeprefix("task_params."))
+    ax.set_ylabel(row_name.removeprefix("task_params."))
     caption = "" if se is None else f" (± 1 s.e. over {trials} trials)"
     ax.set_title(title + caption, fontsize=8)
     fig.colorbar(image, ax=ax)
     return _save(fig, path)
-
-
-def _text(value) -> str:
-    return str(value)

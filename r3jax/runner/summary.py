@@ -66,6 +66,10 @@ def summarise(config, task, cells: dict, points: list) -> dict:
         **kind.metadata(config),
         "points": [p.values for p in points],
     }
+    if swept:
+        from r3jax.runner.sweep import axis_labels
+
+        summary["sweep_axes"] = axis_labels(config)
     summary.update(_stack(per_point) if swept else per_point[0])
     return summary
 
@@ -88,6 +92,7 @@ def per_point_summaries(summary: dict) -> list[dict]:
         "kind",
         "task",
         "points",
+        "sweep_axes",
         "trials",
         "timing",
     }

@@ -7,6 +7,16 @@ A config's ``sweep:`` block maps keys to lists of values::
       task_params.init_high: [[0.5, 0.0], [2.0, 0.0]]
     sweep_mode: grid        # every combination (3 x 2 = 6 points); or zip
 
+Keys that must move together form a *group*: a mapping under a name of its
+own, whose lists are zipped (equal lengths) and then enter the grid as one
+axis::
+
+    sweep:
+      perturbation: [0.2, 0.5, 1.0]
+      p1_width:                         # one axis of 3: its lists side by side
+        task_params.init_low: [[-0.5, 0.0], [-1.0, 0.0], [-2.0, 0.0]]
+        task_params.init_high: [[0.5, 0.0], [1.0, 0.0], [2.0, 0.0]]
+
 A *point* is one ``{key: value}`` assignment. Every key must be a traced
 number of the config's kind (:data:`TRACED`) or a task parameter
 (``task_params.<name>``): those enter the compiled program as array leaves,
@@ -74,42 +84,78 @@ def _check_key(config: BaseConfig, key: Any, source: str) -> None:
         )
 
 
+def _column(config, key, values, hints, source) -> list:
+    """One key's checked list of values."""
+    _check_key(config, key, source)
+    where = f"sweep.{key}"
+    if not isinstance(values, list | tuple):
+        raise ConfigError(source, where, f"must be a list of values, got {values!r}")
+    if not values:
+        raise ConfigError(source, where, "must list at least one value")
+    if key.startswith(TASK_PREFIX):
+        return list(values)
+    try:
+        return [_check_type(v, hints[key], key) for v in values]
+    except TypeError as error:
+        raise ConfigError(source, where, str(error)) from None
+
+
+def _zipped(columns: dict[str, list], source: str, where: str) -> list[dict]:
+    sizes = {key: len(values) for key, values in columns.items()}
+    if len(set(sizes.values())) > 1:
+        lengths = ", ".join(f"{k}: {n}" for k, n in sizes.items())
+        message = f"zip needs lists of equal length ({lengths})"
+        raise ConfigError(source, where, message)
+    rows = zip(*columns.values(), strict=True)
+    return [dict(zip(columns, row, strict=True)) for row in rows]
+
+
+def sweep_axes(config: BaseConfig, source: str = "<config>") -> list[tuple]:
+    """The sweep's axes: ``[(name, [row {key: value}, ...]), ...]``.
+
+    A plain key is an axis of its own; a group (a mapping of keys) is one axis
+    whose rows zip its lists. In ``zip`` mode all axes are zipped in turn.
+    """
+    hints = typing.get_type_hints(type(config))
+    axes = []
+    for name, values in config.sweep.items():
+        if isinstance(values, dict):
+            if not values:
+                raise ConfigError(source, f"sweep.{name}", "an empty group")
+            columns = {
+                key: _column(config, key, v, hints, source) for key, v in values.items()
+            }
+            axes.append((name, _zipped(columns, source, f"sweep.{name}")))
+        else:
+            column = _column(config, name, values, hints, source)
+            axes.append((name, [{name: v} for v in column]))
+    keys = [key for _, rows in axes for key in rows[0]]
+    if len(set(keys)) != len(keys):
+        raise ConfigError(source, "sweep", f"a key appears twice: {keys}")
+    return axes
+
+
 def sweep_points(config: BaseConfig, source: str = "<config>") -> tuple[dict, ...]:
     """The points of ``config.sweep`` in sweep order; ``({},)`` without a sweep.
 
-    Every point is checked as a whole config (:func:`point_config`), so a
-    value outside its key's domain is refused here, before anything runs.
+    ``grid`` is row-major over the axes (the last varies fastest). Every point
+    is checked as a whole config (:func:`point_config`), so a value outside
+    its key's domain is refused here, before anything runs.
 
     Raises:
       ConfigError: naming ``sweep.<key>`` for a key that names nothing or
         changes shapes, an empty or non-list value list, a value of the wrong
-        type, ``zip`` lists of unequal length, or more points than
-        ``max_sweep_points``.
+        type, ``zip`` lists (or a group's lists) of unequal length, or more
+        points than ``max_sweep_points``.
     """
     if not config.sweep:
         return ({},)
-    hints = typing.get_type_hints(type(config))
-    columns = {}
-    for key, values in config.sweep.items():
-        _check_key(config, key, source)
-        where = f"sweep.{key}"
-        if not isinstance(values, list | tuple):
-            raise ConfigError(
-                source, where, f"must be a list of values, got {values!r}"
-            )
-        if not values:
-            raise ConfigError(source, where, "must list at least one value")
-        if not key.startswith(TASK_PREFIX):
-            try:
-                values = [_check_type(v, hints[key], key) for v in values]
-            except TypeError as error:
-                raise ConfigError(source, where, str(error)) from None
-        columns[key] = list(values)
-    keys = list(columns)
-    sizes = [len(columns[k]) for k in keys]
+    axes = sweep_axes(config, source)
+    sizes = [len(rows) for _, rows in axes]
     if config.sweep_mode == "zip":
+        columns = {name: rows for name, rows in axes}
         if len(set(sizes)) > 1:
-            lengths = ", ".join(f"{k}: {n}" for k, n in zip(keys, sizes, strict=True))
+            lengths = ", ".join(f"{k}: {len(v)}" for k, v in columns.items())
             raise ConfigError(
                 source, "sweep", f"zip needs lists of equal length ({lengths})"
             )
@@ -124,11 +170,12 @@ def sweep_points(config: BaseConfig, source: str = "<config>") -> tuple[dict, ..
             "sweep",
             f"{count} points exceed max_sweep_points = {config.max_sweep_points}",
         )
+    rows_per_axis = [rows for _, rows in axes]
     if config.sweep_mode == "zip":
-        rows = zip(*(columns[k] for k in keys), strict=True)
+        combos = zip(*rows_per_axis, strict=True)
     else:
-        rows = itertools.product(*(columns[k] for k in keys))
-    points = tuple(dict(zip(keys, row, strict=True)) for row in rows)
+        combos = itertools.product(*rows_per_axis)
+    points = tuple({k: v for row in combo for k, v in row.items()} for combo in combos)
     for point in points:
         point_config(config, point, source)
     return points
@@ -162,10 +209,28 @@ def point_config(config: BaseConfig, point: dict, source: str = "<config>"):
     return resolved
 
 
+def axis_labels(config: BaseConfig) -> list[list]:
+    """``[[axis name, [row label, ...]], ...]``: what a heat map's ticks say.
+
+    A group's rows are labelled by the value of its first key.
+    """
+    return [
+        [name, [_text(next(iter(row.values()))) for row in rows]]
+        for name, rows in sweep_axes(config)
+    ]
+
+
+def _text(value) -> str:
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_text(v) for v in value) + "]"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def point_label(point: dict) -> str:
     """A short label: ``init_sigma=0.1, init_high=[2.0, 0.0]``."""
     if not point:
         return "unswept"
     return ", ".join(
-        f"{key.removeprefix(TASK_PREFIX)}={value}" for key, value in point.items()
+        f"{key.removeprefix(TASK_PREFIX)}={_text(value)}"
+        for key, value in point.items()
     )

@@ -81,3 +81,39 @@ def test_bad_sweeps_name_file_and_key(tmp_path, case):
         sweep_points(config, str(tmp_path / "sweep.yaml"))
     assert error.value.key.startswith("sweep")
     assert "sweep.yaml" in str(error.value) and message in str(error.value)
+
+
+def test_a_group_zips_its_keys_into_one_grid_axis(tmp_path):
+    config = _load(
+        tmp_path,
+        "kind: one_step\nsweep:\n  width:\n"
+        "    task_params.init_low: [[-1.0, 0.0], [-2.0, 0.0]]\n"
+        "    task_params.init_high: [[1.0, 0.0], [2.0, 0.0]]\n"
+        "  perturbation: [0.1, 0.2, 0.5]\n",
+    )
+    points = sweep_points(config)
+    assert len(points) == 6  # 2 widths x 3 perturbations, row-major
+    assert points[0] == {
+        "task_params.init_low": [-1.0, 0.0],
+        "task_params.init_high": [1.0, 0.0],
+        "perturbation": 0.1,
+    }
+    assert points[4]["task_params.init_high"] == [2.0, 0.0]
+    assert points[4]["perturbation"] == 0.2
+    from r3jax.runner.sweep import axis_labels
+
+    assert axis_labels(config) == [
+        ["width", ["[-1, 0]", "[-2, 0]"]],
+        ["perturbation", ["0.1", "0.2", "0.5"]],
+    ]
+
+
+def test_a_group_of_unequal_lists_is_refused(tmp_path):
+    config = _load(
+        tmp_path,
+        "kind: one_step\nsweep:\n  width:\n    task_params.init_low: [[-1.0, 0.0]]\n"
+        "    task_params.init_high: [[1.0, 0.0], [2.0, 0.0]]\n",
+    )
+    with pytest.raises(ConfigError, match="equal length") as error:
+        sweep_points(config, "x.yaml")
+    assert error.value.key == "sweep.width"

@@ -289,7 +289,13 @@ def numpy_check(config, state, metrics, reuse):
 def _mean_sd(x):
     x = np.asarray(x, np.float64).ravel()
     x = x[np.isfinite(x)]
-    return {"mean": float(np.mean(x)), "sd": float(np.std(x)), "n": int(x.size)}
+    sd = float(np.std(x))
+    return {
+        "mean": float(np.mean(x)),
+        "sd": sd,
+        "se": sd / math.sqrt(max(x.size, 1)),  # as if independent
+        "n": int(x.size),
+    }
 
 
 def dataset_terms(em, chi, steps):
@@ -467,13 +473,13 @@ ROWS = [
     ("chi mean", "chi_mean", "{mean:6.3f}"),
     ("chi sd", "chi_sd_in_dataset", "{mean:6.3f}"),
     ("chi2 sd", "chi_sd_chisquare", "{mean:6.3f}"),
-    ("corr", "corr_em_chi_in_dataset", "{mean:+6.3f}"),
-    ("RWR s", "rwr_shift_in_dataset", "{mean:+8.5f}"),
+    ("corr", "corr_em_chi_in_dataset", "{mean:+.3f}({se:.3f})"),
+    ("RWR s", "rwr_shift_in_dataset", "{mean:+.4f}({se:.4f})"),
     ("s2 ratio", "update_ratio", "{mean:7.4f}"),
     ("  first", "update_ratio_first", "{mean:7.4f}"),
     ("  later", "update_ratio_later", "{mean:7.4f}"),
     ("flat", "update_ratio_flat_em", "{mean:7.4f}"),
-    ("R' effect", "update_em_effect", "{mean:+7.4f}"),
+    ("R' effect", "update_em_effect", "{mean:+.4f}({se:.4f})"),
     ("@k_L", "update_at_old_mean", "{mean:7.4f}"),
     ("shift", "update_mean_shift", "{mean:7.4f}"),
     ("Eq6 D^L", "update_rwr_newest", "{mean:7.4f}"),
@@ -488,10 +494,10 @@ def print_table(label, result, timing, checks):
         + ", ".join(f"{k} {v:.1e}" for k, v in checks.items())
     )
     cols = [(s, sub) for s in result for sub in result[s]]
-    print(f"{'':>10} " + " ".join(f"{s + '/' + sub:>12}" for s, sub in cols))
+    print(f"{'':>10} " + " ".join(f"{s + '/' + sub:>15}" for s, sub in cols))
     for name, key, fmt in ROWS:
         cells = [fmt.format(**result[s][sub][key]) for s, sub in cols]
-        print(f"{name:>10} " + " ".join(f"{c:>12}" for c in cells))
+        print(f"{name:>10} " + " ".join(f"{c:>15}" for c in cells))
 
     def corr_steps(r):
         value = r["corr_em_steps_pooled"]
@@ -499,7 +505,7 @@ def print_table(label, result, timing, checks):
 
     print(
         f"{'corr N_d':>10} "
-        + " ".join(f"{corr_steps(result[s][sub]):>12}" for s, sub in cols)
+        + " ".join(f"{corr_steps(result[s][sub]):>15}" for s, sub in cols)
     )
     for p_i, p in enumerate(SHARPEN):
         cells = [
@@ -507,7 +513,7 @@ def print_table(label, result, timing, checks):
             f"/{result[s][sub]['sharpen_ratio_newest'][p_i]:.3f}"
             for s, sub in cols
         ]
-        print(f"{'p=' + str(int(p)):>10} " + " ".join(f"{c:>12}" for c in cells))
+        print(f"{'p=' + str(int(p)):>10} " + " ".join(f"{c:>15}" for c in cells))
     for name, fn in (
         ("sigma 0", lambda r: f"{r['sigma_by_iteration'][0]:.4f}"),
         ("sigma end", lambda r: f"{r['sigma_by_iteration'][-1]:.4f}"),
@@ -515,7 +521,7 @@ def print_table(label, result, timing, checks):
         ("sigma min", lambda r: f"{r['sigma_min']:.4f}"),
         ("repro err", lambda r: f"{r['recomputed_sigma_max_rel_err']:.1e}"),
     ):
-        print(f"{name:>10} " + " ".join(f"{fn(result[s][sub]):>12}" for s, sub in cols))
+        print(f"{name:>10} " + " ".join(f"{fn(result[s][sub]):>15}" for s, sub in cols))
 
 
 def main(argv=None):

@@ -524,6 +524,127 @@ def print_table(label, result, timing, checks):
         print(f"{name:>10} " + " ".join(f"{fn(result[s][sub]):>15}" for s, sub in cols))
 
 
+MARKDOWN_ROWS = [
+    # (label, key or None, format, with standard error)
+    ("sample return R(d)", "return", "{:.1f}", False),
+    ("steps taken N_d (of N)", "steps_per_episode", "{:.0f}", False),
+    ("episodes terminated", "terminated_frac", "{:.3f}", False),
+    ("corr(R', N_d) in D^l (pooled)", "corr_em_steps_pooled", "{:+.2f}", False),
+    ("1. R' max/min in D^l", "em_max_over_min_in_dataset", "{:.2f}", False),
+    ("1. Kish ESS(R')/M in D^l", "em_ess_frac_in_dataset", "{:.3f}", False),
+    ("1. CV(R') in D^l", "em_cv_in_dataset", "{:.3f}", False),
+    ("1. ESS(R')/C, final buffer", "em_ess_frac_buffer_R_only", "{:.3f}", False),
+    (
+        "1. run's em_ess(R' w^nu)/episodes used, last update",
+        "em_ess_frac_run_last",
+        "{:.3f}",
+        False,
+    ),
+    ("2. mean chi", "chi_mean", "{:.3f}", False),
+    ("2. sd(chi) in D^l", "chi_sd_in_dataset", "{:.3f}", False),
+    ("2. sqrt(2/N_d) (chi-square)", "chi_sd_chisquare", "{:.3f}", False),
+    ("2. corr(R', chi) in D^l", "corr_em_chi_in_dataset", "{:+.3f}", True),
+    (
+        "2. s = corr CV sd (Eq. 6 on D^l, fixed mean)",
+        "rwr_shift_in_dataset",
+        "{:+.4f}",
+        True,
+    ),
+    ("3. sigma_{L+1}^2/sigma_L^2, all updates", "update_ratio", "{:.4f}", False),
+    ("3. ... first update", "update_ratio_first", "{:.4f}", False),
+    ("3. ... later updates", "update_ratio_later", "{:.4f}", False),
+    (
+        "3. same with flat EM weights (R' = 1, same w^nu)",
+        "update_ratio_flat_em",
+        "{:.4f}",
+        False,
+    ),
+    ("3. R' effect (ratio - flat)", "update_em_effect", "{:+.4f}", True),
+    (
+        "3. weighted residual variance at the old mean k_L",
+        "update_at_old_mean",
+        "{:.4f}",
+        False,
+    ),
+    (
+        "3. drop bought by the mean shift k_L -> k_{L+1}",
+        "update_mean_shift",
+        "{:.4f}",
+        False,
+    ),
+    ("3. Eq. 6 on D^L alone", "update_rwr_newest", "{:.4f}", False),
+    ("3. Eq. 6 on D^L alone, flat", "update_rwr_newest_flat", "{:.4f}", False),
+    (
+        "sigma factor per update (geometric mean)",
+        "sigma_factor_per_update_geo",
+        "{:.4f}",
+        False,
+    ),
+    ("updates to halve sigma at that rate", "updates_to_halve_sigma", "{:.0f}", False),
+    ("6. sigma_1 -> final sigma (trial mean)", None, None, False),
+    ("6. smallest sigma seen (any trial, any L)", "sigma_min", "{:.3f}", False),
+    ("6. fraction of sigmas at the floor", "at_floor_frac", "{:.3f}", False),
+]
+MARKDOWN_LISTS = [
+    (
+        "4. sigma ratio, R'^p on the final buffer, p = 1/5/20/100",
+        "sharpen_ratio_buffer",
+    ),
+    ("4. same, ESS(R'^p w^nu)/C", "sharpen_em_ess_frac_buffer"),
+    ("4. sigma ratio, R'^p on D^L alone (Eq. 6)", "sharpen_ratio_newest"),
+    ("4. same, k not refitted (at k_L)", "sharpen_ratio_newest_at_old_mean"),
+    ("4. same, ESS(R'^p)/M", "sharpen_em_ess_frac_newest"),
+]
+
+
+def markdown(path):
+    """Markdown tables of a JSON this script wrote (``--tables``)."""
+    with open(path) as fh:
+        report = json.load(fh)
+    lines = []
+    for label, run_ in report["runs"].items():
+        sc = run_["scenarios"]
+        cols = [(s, sub) for s in sc for sub in sc[s]]
+        lines += [
+            "",
+            f"**{label}**: {run_['trials']} trials x {run_['iterations']} iterations, "
+            f"M = {run_['M']}, N = {run_['N']}, gamma = {run_['gamma']} "
+            f"(`{run_['config']}`, {' '.join(run_['overrides'])})",
+            "",
+            "| quantity | " + " | ".join(f"{s} {sub}" for s, sub in cols) + " |",
+            "|---|" + "---:|" * len(cols),
+        ]
+        for name, key, fmt, with_se in MARKDOWN_ROWS:
+            cells = []
+            for s, sub in cols:
+                d = sc[s][sub]
+                if key is None:
+                    t = d["sigma_by_iteration"]
+                    cells.append(f"{t[0]:.3f} -> {t[-1]:.3f}")
+                elif d.get(key) is None:
+                    cells.append("-")
+                elif isinstance(d[key], dict):
+                    cell = fmt.format(d[key]["mean"])
+                    if with_se:
+                        cell += " ± " + fmt.format(d[key]["se"]).lstrip("+")
+                    cells.append(cell)
+                else:
+                    cells.append(fmt.format(d[key]))
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        for name, key in MARKDOWN_LISTS:
+            cells = ["/".join(f"{x:.3f}" for x in sc[s][sub][key]) for s, sub in cols]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        repro = max(sc[s][sub]["recomputed_sigma_max_rel_err"] for s, sub in cols)
+        checks = ", ".join(f"{k} {v:.1e}" for k, v in run_["checks"].items())
+        lines += [
+            "",
+            f"Checks: {checks}; every recomputed sigma_(L+1) against the run's: "
+            f"max rel. err. {repro:.1e}. Compile {run_['timing']['compile_s']:.1f} s, "
+            f"run {run_['timing']['run_s']:.1f} s.",
+        ]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(
         description=__doc__.split("\n\n")[0],
@@ -554,7 +675,13 @@ def main(argv=None):
     )
     parser.add_argument("--skip-arm", action="store_true")
     parser.add_argument("--skip-plate", action="store_true")
+    parser.add_argument(
+        "--tables", metavar="JSON", help="only print markdown tables of a JSON output"
+    )
     args = parser.parse_args(argv)
+    if args.tables:
+        print(markdown(args.tables))
+        return
     scenarios = [name.strip() for name in args.scenarios.split(",") if name.strip()]
     runs = []
     if not args.skip_plate:

@@ -31,6 +31,12 @@ buffer and the per-iteration metrics apart:
 6. **The floor**: the smallest ``sigma`` seen, and how often it sat at
    ``sigma_floor``.
 
+Besides the runner's scenarios (NIW, IW, R3, ``nu=<value>``), ``RWR`` runs the
+loop with ``reuse`` off (Eq. (6) on ``D^L`` alone), to separate what sample
+reuse contributes. Eq. (9) and the last Eq. (7) update are re-derived in
+float64 numpy from the buffer as an independent check. ``docs/sigma.md``
+reports the results.
+
 Usage (defaults finish in a few minutes on 2 CPU cores)::
 
     PYTHONPATH=. python experiments/sigma_study.py --out sigma_study.json

@@ -112,11 +112,11 @@ def table(summary: dict) -> str:
     from r3jax.runner.sweep import point_label
 
     kind = KINDS[summary["kind"]]
-    lines = [kind.TABLE_HEADER]
-    for point, point_summary in zip(
-        summary["points"], per_point_summaries(summary), strict=True
-    ):
-        lines += kind.table_rows(point_summary, point_label(point)[:24])
+    labels = [point_label(point) for point in summary["points"]]
+    width = max(5, *map(len, labels))
+    lines = [kind.TABLE_HEADER.format(point="point", width=width)]
+    for label, point_summary in zip(labels, per_point_summaries(summary), strict=True):
+        lines += kind.table_rows(point_summary, label.ljust(width))
     return "\n".join(lines)
 
 

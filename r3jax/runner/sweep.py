@@ -212,10 +212,11 @@ def point_config(config: BaseConfig, point: dict, source: str = "<config>"):
 def axis_labels(config: BaseConfig) -> list[list]:
     """``[[axis name, [row label, ...]], ...]``: what a heat map's ticks say.
 
-    A group's rows are labelled by the value of its first key.
+    A group's rows are labelled by the value of its last key, so list the key
+    that reads best last (``init_high`` for a half-width).
     """
     return [
-        [name, [_text(next(iter(row.values()))) for row in rows]]
+        [name, [_text(list(row.values())[-1]) for row in rows]]
         for name, rows in sweep_axes(config)
     ]
 

@@ -103,7 +103,7 @@ def test_a_group_zips_its_keys_into_one_grid_axis(tmp_path):
     from r3jax.runner.sweep import axis_labels
 
     assert axis_labels(config) == [
-        ["width", ["[-1, 0]", "[-2, 0]"]],
+        ["width", ["[1, 0]", "[2, 0]"]],
         ["perturbation", ["0.1", "0.2", "0.5"]],
     ]
 

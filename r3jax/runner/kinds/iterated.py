@@ -224,7 +224,8 @@ def metadata(config) -> dict:
 
 
 TABLE_HEADER = (
-    f"{'point':<24} {'M':>4} {'scenario':>10} {'J first':>10} {'J last':>10} "
+    "{point:<{width}} "
+    f"{'M':>4} {'scenario':>10} {'J first':>10} {'J last':>10} "
     f"{'J best':>10}"
 )
 
@@ -234,7 +235,7 @@ def table_rows(summary_point: dict, label: str) -> list[str]:
     for m, curves in summary_point["return"].items():
         for scenario, curve in curves.items():
             rows.append(
-                f"{label:<24} {m:>4} {scenario:>10} {curve[0]:>10.4f} "
+                f"{label} {m:>4} {scenario:>10} {curve[0]:>10.4f} "
                 f"{curve[-1]:>10.4f} {max(curve):>10.4f}"
             )
     return rows

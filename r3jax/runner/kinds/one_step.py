@@ -267,14 +267,15 @@ def table_rows(summary_point: dict, label: str) -> list[str]:
     for m in summary_point["true_return"]:
         curve = summary_point["true_return"][m]
         rows.append(
-            f"{label:<24} {m:>4} {summary_point['best_nu_true'][m]:>8.1f} "
+            f"{label} {m:>4} {summary_point['best_nu_true'][m]:>8.1f} "
             f"{curve[0]:>9.4f} {curve[-1]:>9.4f} {max(curve):>9.4f}"
         )
     return rows
 
 
 TABLE_HEADER = (
-    f"{'point':<24} {'M':>4} {'best nu':>8} {'J(NIW)':>9} {'J(IW)':>9} {'max J':>9}"
+    "{point:<{width}} "
+    f"{'M':>4} {'best nu':>8} {'J(NIW)':>9} {'J(IW)':>9} {'max J':>9}"
 )
 
 

@@ -23,6 +23,7 @@ from typing import Any
 import yaml
 
 from r3jax.core.iwcv import NORMALIZERS
+from r3jax.runner import safe_yaml
 
 
 class ConfigError(ValueError):
@@ -291,12 +292,16 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
     """
     source = str(path)
     try:
-        text = Path(path).read_text()
+        text = safe_yaml.read_text(path)
     except OSError as error:
         message = f"cannot read the file ({error.strerror})"
         raise ConfigError(source, None, message) from None
+    except safe_yaml.TextFileError as error:
+        raise ConfigError(source, None, str(error)) from None
     try:
-        raw = yaml.safe_load(text)
+        raw = safe_yaml.load(text)
+    except safe_yaml.YAMLRefused as error:
+        raise ConfigError(source, error.key, error.message) from None
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
@@ -309,7 +314,9 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
         if not sep or not key:
             raise ConfigError(source, None, f"--set {item!r}: expected key=value")
         try:
-            value = yaml.safe_load(text_value)
+            value = safe_yaml.load(text_value)
+        except safe_yaml.YAMLRefused as error:
+            raise ConfigError(source, key, f"--set value: {error.message}") from None
         except yaml.YAMLError:
             raise ConfigError(
                 source, key, f"--set value {text_value!r} is not valid YAML"

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from r3jax.runner import cli, experiments
+from tests.runner.test_config import _laughs
 
 REPO = Path(__file__).parents[2]
 TINY = """\
@@ -190,6 +191,16 @@ BAD_INPUTS = {
     "--set": ("experiment: fig6\n", ("--set", "nope=1"), "'nope'"),
     "task parameter": ("experiment: fig6\ntask: {mass: [1, 2]}\n", (), "'task.mass'"),
     "task unknown": ("experiment: fig6\ntask: {colour: 1}\n", (), "'task.colour'"),
+    "nested aliases": (
+        f"experiment: fig6\ntask: {{init_low: {_laughs()}}}\n",
+        (),
+        "'task': the YAML expands",
+    ),
+    "nested aliases in --set": (
+        "experiment: fig6\n",
+        ("--set", f"task.init_low={_laughs()}"),
+        "'task.init_low'",
+    ),
 }
 
 

@@ -117,3 +117,73 @@ def test_bad_set(tmp_path, override, message):
     path = _write(tmp_path, "experiment: fig6\n")
     with pytest.raises(ConfigError, match=message):
         load(path, (override,))
+
+
+def _laughs(levels: int = 9, width: int = 10) -> str:
+    """A flow list of anchors ``l0 .. l{levels}``, each a list of ``width``
+    uses of the previous one: it expands to more than ``width ** levels``
+    scalars, in about ``60 * levels`` bytes."""
+    items = ["&l0 [" + ", ".join(["lol"] * width) + "]"]
+    for level in range(1, levels + 1):
+        uses = ", ".join([f"*l{level - 1}"] * width)
+        items.append(f"&l{level} [{uses}]")
+    return "[" + ", ".join(items) + "]"
+
+
+@pytest.mark.parametrize(
+    ("body", "key"),
+    [
+        ("task: {init_low: BOMB}\n", "task"),  # under the task mapping
+        ("task: {a: BOMB}\n", "task"),
+        ("episodes: BOMB\n", "episodes"),  # a list value
+        ("nu_grid: [0.0, BOMB]\n", "nu_grid"),
+    ],
+)
+def test_nested_aliases_are_refused_before_they_expand(tmp_path, body, key):
+    # About 1 KB that expands to 10^9 scalars once anything walks it.
+    text = "experiment: fig6\n" + body.replace("BOMB", _laughs())
+    assert len(text) < 1200
+    with pytest.raises(ConfigError, match="expands to more than") as error:
+        load(_write(tmp_path, text))
+    assert error.value.key == key
+
+
+def test_nested_aliases_in_a_set_value_are_refused(tmp_path):
+    path = _write(tmp_path, "experiment: fig6\n")
+    with pytest.raises(ConfigError, match="expands to more than") as error:
+        load(path, (f"task.init_low={_laughs()}",))
+    assert error.value.key == "task.init_low"
+
+
+def test_a_recursive_alias_is_refused(tmp_path):
+    path = _write(tmp_path, "experiment: fig6\ntask: &a {init_low: *a}\n")
+    with pytest.raises(ConfigError, match="recursive") as error:
+        load(path)
+    assert error.value.key == "task"
+
+
+def test_deep_nesting_is_refused(tmp_path):
+    path = _write(tmp_path, "experiment: fig6\ntask: " + "[" * 5000 + "]" * 5000)
+    with pytest.raises(ConfigError, match="nests deeper") as error:
+        load(path)
+    assert error.value.key == "task"
+
+
+def test_a_file_over_the_size_limit_is_refused_before_parsing(tmp_path):
+    path = _write(tmp_path, "experiment: fig6\n" + "# padding\n" * 110_000)
+    with pytest.raises(ConfigError, match="larger than"):
+        load(path)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("experiment: fig6\nseed: 2001-13-45\n", "seed"),  # resolves as a date
+        ("experiment: fig6\nseed: " + "9" * 5000 + "\n", "seed"),  # int(str) limit
+        ("experiment: fig6\ntrials: !!int abc\n", "trials"),
+    ],
+)
+def test_values_yaml_cannot_construct_are_config_errors(tmp_path, text, key):
+    with pytest.raises(ConfigError, match="cannot be read") as error:
+        load(_write(tmp_path, text))
+    assert error.value.key == key

@@ -16,7 +16,7 @@ them. Nesting is unbounded too, and the composer recurses once per level.
 * holds an alias inside the node it names (a recursive structure);
 
 and :func:`read_text` refuses a file of more than :data:`MAX_BYTES` before
-parsing it. A value that PyYAML resolves but
+parsing it, or one that is not UTF-8 text. A value that PyYAML resolves but
 cannot construct (``2001-13-45``, an integer of 5,000 digits) is refused the
 same way, instead of escaping as a ``ValueError``.
 """
@@ -44,7 +44,7 @@ class YAMLRefused(yaml.YAMLError):
 
 
 class TextFileError(ValueError):
-    """A file too large to be a config."""
+    """A file too large to be a config, or not UTF-8 text."""
 
 
 class BoundedLoader(yaml.SafeLoader):
@@ -127,10 +127,15 @@ def read_text(path: str | Path) -> str:
 
     Raises:
       OSError: the file cannot be read.
-      TextFileError: too large.
+      TextFileError: too large, or not UTF-8.
     """
     with open(path, "rb") as handle:
         data = handle.read(MAX_BYTES + 1)
     if len(data) > MAX_BYTES:
         raise TextFileError(f"is larger than {MAX_BYTES} bytes: not a config")
-    return data.decode("utf-8")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        raise TextFileError(
+            f"is not UTF-8 text (byte {error.start} is {data[error.start]:#04x})"
+        ) from None

@@ -201,6 +201,7 @@ BAD_INPUTS = {
         ("--set", f"task.init_low={_laughs()}"),
         "'task.init_low'",
     ),
+    "binary file": (b"experiment: fig6\n\x00\xff\x81", (), "not UTF-8"),
 }
 
 
@@ -208,7 +209,10 @@ BAD_INPUTS = {
 def test_bad_input_exits_2_with_one_line_and_no_run_directory(run, tmp_path, case):
     text, extra, needle = BAD_INPUTS[case]
     config = tmp_path / "bad.yaml"
-    config.write_text(text)
+    if isinstance(text, bytes):
+        config.write_bytes(text)
+    else:
+        config.write_text(text)
     status, stdout, stderr = run(config, tmp_path / "out", *extra)
     assert status == 2
     assert stderr.count("\n") == 1 and needle in stderr and str(config) in stderr

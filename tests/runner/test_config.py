@@ -175,6 +175,14 @@ def test_a_file_over_the_size_limit_is_refused_before_parsing(tmp_path):
         load(path)
 
 
+def test_a_binary_file_is_refused(tmp_path):
+    path = tmp_path / "binary.yaml"
+    path.write_bytes(b"experiment: fig6\n\xff\xfe\x00\x81garbage")
+    with pytest.raises(ConfigError, match="not UTF-8") as error:
+        load(path)
+    assert str(path) in str(error.value)
+
+
 @pytest.mark.parametrize(
     ("text", "key"),
     [

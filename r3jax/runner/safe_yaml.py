@@ -18,9 +18,11 @@ them. Nesting is unbounded too, and the composer recurses once per level.
 and :func:`read_text` refuses a file of more than :data:`MAX_BYTES` before
 parsing it, or one that is not UTF-8 text. A value that PyYAML resolves but
 cannot construct (``2001-13-45``, an integer of 5,000 digits) is refused the
-same way, instead of escaping as a ``ValueError``.
+same way, instead of escaping as a ``ValueError``. Numbers in exponent form
+without a dot (``1e-3``) are numbers, as in YAML 1.2, not strings.
 """
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +95,16 @@ class BoundedLoader(yaml.SafeLoader):
             self._depth -= 1
         self._sizes[id(node)] = self._count - start
         return node
+
+
+# YAML 1.1, which PyYAML follows, reads ``1e-3`` and ``-1e40`` as strings (its
+# floats need a dot and a signed exponent); YAML 1.2 and JSON read them as
+# numbers, as anyone writing a config means them.
+BoundedLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+.0123456789"),
+)
 
 
 def load(text: str) -> Any:

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 
+from r3jax.runner import safe_yaml
 from r3jax.runner.config import ConfigError, IteratedConfig, load, to_mapping
 
 CONFIGS = sorted((Path(__file__).parents[2] / "configs").glob("*.yaml"))
@@ -195,3 +196,12 @@ def test_values_yaml_cannot_construct_are_config_errors(tmp_path, text, key):
     with pytest.raises(ConfigError, match="cannot be read") as error:
         load(_write(tmp_path, text))
     assert error.value.key == key
+
+
+def test_exponent_numbers_without_a_dot_are_numbers(tmp_path):
+    # YAML 1.1 reads 1e-3 as a string; a config means the number.
+    path = _write(tmp_path, "experiment: fig6\nsigma_floor: 1e-3\ngamma: 9.5E-1\n")
+    config = load(path, ("task.init_high=[1e0, -0e5]",))
+    assert config.sigma_floor == 0.001 and config.gamma == 0.95
+    assert config.task == {"init_high": [1.0, -0.0]}
+    assert safe_yaml.load("[1e3x, 1e3, 1_0e1, .5e1]") == ["1e3x", 1000.0, 100.0, 5.0]

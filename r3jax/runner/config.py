@@ -14,12 +14,14 @@ Two kinds of experiment:
 """
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from r3jax.core.iwcv import NORMALIZERS
@@ -179,12 +181,29 @@ def _check_type(value: Any, hint: Any, path: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise TypeError(f"must be a number, got {value!r}")
-        return float(value)
+        return _finite_float(value)
     if hint is str:
         if not isinstance(value, str):
             raise TypeError(f"must be a string, got {value!r}")
         return value
     raise TypeError(f"unsupported type {hint}")
+
+
+#: Every number a run computes with is float32 (JAX's default): a config float
+#: must be finite there too.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _finite_float(value: int | float) -> float:
+    """``float(value)`` if it is finite and within float32's range, else
+    ``TypeError`` (``.nan``, ``.inf`` and ``1e40`` are not numbers a run can use)."""
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond float64
+        number = math.inf
+    if not math.isfinite(number) or abs(number) > FLOAT32_MAX:
+        raise TypeError(f"must be a finite number (float32), got {value!r}")
+    return number
 
 
 def _type_name(hint: Any) -> str:
@@ -194,6 +213,11 @@ def _type_name(hint: Any) -> str:
 def _validate(config: BaseConfig, source: str) -> None:
     def fail(key, message):
         raise ConfigError(source, key, message)
+
+    def positive(key):  # and still positive in float32, where runs compute
+        value = getattr(config, key)
+        if not np.float32(value) > 0:
+            fail(key, f"must be positive (and nonzero in float32), got {value}")
 
     for key in ("trials", "steps", "eval_episodes") + (
         ("iterations",) if isinstance(config, IteratedConfig) else ()
@@ -216,15 +240,13 @@ def _validate(config: BaseConfig, source: str) -> None:
         )
     if not 0.0 < config.gamma <= 1.0:
         fail("gamma", f"must lie in (0, 1], got {config.gamma}")
-    if config.sigma_floor <= 0:
-        fail("sigma_floor", f"must be positive, got {config.sigma_floor}")
+    positive("sigma_floor")
     if isinstance(config.devices, str) and config.devices != "auto":
         fail("devices", f"must be 'auto' or a positive integer, got {config.devices!r}")
     if isinstance(config.devices, int) and config.devices < 1:
         fail("devices", f"must be 'auto' or a positive integer, got {config.devices}")
     if isinstance(config, OneStepConfig):
-        if config.target_sigma <= 0:
-            fail("target_sigma", f"must be positive, got {config.target_sigma}")
+        positive("target_sigma")
         if config.perturbation < 0:
             fail("perturbation", f"must be non-negative, got {config.perturbation}")
     if config.experiment == "fig9" and len(config.episodes) != 1:
@@ -249,8 +271,7 @@ def _validate(config: BaseConfig, source: str) -> None:
                 "init_k",
                 f"must be [low, high] with low <= high, got {list(config.init_k)}",
             )
-        if config.init_sigma <= 0:
-            fail("init_sigma", f"must be positive, got {config.init_sigma}")
+        positive("init_sigma")
         if config.chunk < 0:
             fail("chunk", f"must be 0 or a positive integer, got {config.chunk}")
 

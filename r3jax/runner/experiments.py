@@ -90,17 +90,37 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
         if name not in params._fields:
             known = ", ".join(params._fields)
             raise ConfigError(source, key, f"unknown task parameter (known: {known})")
-        default = getattr(params, name)
-        try:
-            array = jnp.asarray(value, default.dtype)
-        except (TypeError, ValueError):
-            raise ConfigError(source, key, f"must be numeric, got {value!r}") from None
-        if array.shape != default.shape:
-            raise ConfigError(
-                source, key, f"must have shape {list(default.shape)}, got {value!r}"
-            )
-        updates[name] = array
+        updates[name] = _task_parameter(value, getattr(params, name), source, key)
     return task, params._replace(**updates)
+
+
+def _task_parameter(value: Any, default: jax.Array, source: str, key: str):
+    """``value`` as an array of the default's shape and dtype, or ConfigError:
+    it must hold only numbers, finite as given and in that dtype (``1e40`` is
+    ``inf`` in float32)."""
+
+    def numeric(x):
+        if isinstance(x, list):
+            return all(numeric(item) for item in x)
+        return isinstance(x, int | float) and not isinstance(x, bool)
+
+    shape = list(default.shape)
+    not_finite = f"must be finite numbers in {default.dtype}, got {value!r}"
+    try:
+        if not numeric(value):
+            raise ValueError
+        exact = np.asarray(value, np.float64)
+    except OverflowError:  # an integer beyond float64
+        raise ConfigError(source, key, not_finite) from None
+    except ValueError:  # not numbers, or a ragged list
+        raise ConfigError(source, key, f"must be numeric, got {value!r}") from None
+    if list(exact.shape) != shape:
+        raise ConfigError(source, key, f"must have shape {shape}, got {value!r}")
+    with np.errstate(over="ignore"):
+        array = exact.astype(default.dtype)
+    if not (np.all(np.isfinite(exact)) and np.all(np.isfinite(array))):
+        raise ConfigError(source, key, not_finite)
+    return jnp.asarray(array)
 
 
 def _identity(config: BaseConfig, episodes: int, role: str) -> dict:

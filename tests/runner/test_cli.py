@@ -202,6 +202,22 @@ BAD_INPUTS = {
         "'task.init_low'",
     ),
     "binary file": (b"experiment: fig6\n\x00\xff\x81", (), "not UTF-8"),
+    "NaN": ("experiment: fig6\n", ("--set", "init_sigma=.nan"), "'init_sigma'"),
+    "task NaN": (
+        "experiment: fig6\n",
+        ("--set", "task.init_low=[.nan, 0]"),
+        "'task.init_low': must be finite",
+    ),
+    "task inf in float32": (
+        "experiment: fig6\n",
+        ("--set", "task.init_low=[-1e40, 0]"),
+        "'task.init_low': must be finite numbers in float32",
+    ),
+    "task not a number": (
+        "experiment: fig6\ntask: {init_low: [true, 0]}\n",
+        (),
+        "'task.init_low': must be numeric",
+    ),
 }
 
 

@@ -205,3 +205,30 @@ def test_exponent_numbers_without_a_dot_are_numbers(tmp_path):
     assert config.sigma_floor == 0.001 and config.gamma == 0.95
     assert config.task == {"init_high": [1.0, -0.0]}
     assert safe_yaml.load("[1e3x, 1e3, 1_0e1, .5e1]") == ["1e3x", 1000.0, 100.0, 5.0]
+
+
+@pytest.mark.parametrize(
+    ("experiment", "override", "key", "message"),
+    [
+        ("fig6", "init_sigma=.nan", "init_sigma", "finite"),
+        ("fig6", "init_sigma=.inf", "init_sigma", "finite"),
+        ("fig6", "sigma_floor=.nan", "sigma_floor", "finite"),
+        ("fig6", "init_k=[0.0, .nan]", "init_k", "finite"),
+        ("fig6", "gamma=-.inf", "gamma", "finite"),
+        ("fig4", "target_sigma=.nan", "target_sigma", "finite"),
+        ("fig4", "perturbation=.nan", "perturbation", "finite"),
+        ("fig4", "target_k=[1e40, 0.0]", "target_k", "finite"),  # inf in float32
+        pytest.param(
+            "fig4", "perturbation=1" + "0" * 400, "perturbation", "finite", id="10**400"
+        ),
+        ("fig6", "sigma_floor=1e-50", "sigma_floor", "positive"),  # 0 in float32
+        ("fig4", "target_sigma=1e-46", "target_sigma", "positive"),
+    ],
+)
+def test_numbers_must_be_finite_and_in_their_domain(
+    tmp_path, experiment, override, key, message
+):
+    path = _write(tmp_path, f"experiment: {experiment}\n")
+    with pytest.raises(ConfigError, match=message) as error:
+        load(path, (override,))
+    assert error.value.key == key

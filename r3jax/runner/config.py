@@ -47,7 +47,8 @@ class BaseConfig:
     Attributes:
       experiment: ``fig4``, ``fig5``, ``fig6`` or ``fig9``.
       seed: root of every random number of the run; the same config and seed
-        reproduce identical arrays.
+        reproduce identical arrays. In [0, 2**32): ``jax.random.key`` keeps
+        32 bits, so any other seed would repeat one of these.
       trials: independent repetitions (the paper uses 20, or 10 for Fig. 9).
       episodes: the values of ``M`` to sweep; each is one compiled cell.
       steps: ``N``, steps per episode.
@@ -189,6 +190,8 @@ def _check_type(value: Any, hint: Any, path: str) -> Any:
     raise TypeError(f"unsupported type {hint}")
 
 
+INT32_MAX = 2**31 - 1
+
 #: Every number a run computes with is float32 (JAX's default): a config float
 #: must be finite there too.
 FLOAT32_MAX = float(np.finfo(np.float32).max)
@@ -219,6 +222,13 @@ def _validate(config: BaseConfig, source: str) -> None:
         if not np.float32(value) > 0:
             fail(key, f"must be positive (and nonzero in float32), got {value}")
 
+    if not 0 <= config.seed < 2**32:
+        fail("seed", f"must lie in [0, 2**32), got {config.seed}")
+    for f in dataclasses.fields(config):  # counts index int32 arrays in a run
+        value = getattr(config, f.name)
+        items = value if isinstance(value, tuple) else (value,)
+        if f.name != "seed" and any(type(v) is int and v > INT32_MAX for v in items):
+            fail(f.name, f"must be at most {INT32_MAX}, got {value}")
     for key in ("trials", "steps", "eval_episodes") + (
         ("iterations",) if isinstance(config, IteratedConfig) else ()
     ):

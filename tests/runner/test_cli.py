@@ -213,6 +213,7 @@ BAD_INPUTS = {
         ("--set", "task.init_low=[-1e40, 0]"),
         "'task.init_low': must be finite numbers in float32",
     ),
+    "seed 2**70": ("experiment: fig6\nseed: 1180591620717411303424\n", (), "'seed'"),
     "task not a number": (
         "experiment: fig6\ntask: {init_low: [true, 0]}\n",
         (),

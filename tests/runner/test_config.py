@@ -232,3 +232,25 @@ def test_numbers_must_be_finite_and_in_their_domain(
     with pytest.raises(ConfigError, match=message) as error:
         load(path, (override,))
     assert error.value.key == key
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("seed=1180591620717411303424", "seed"),  # 2**70: OverflowError in JAX
+        ("seed=4294967296", "seed"),  # 2**32: JAX would run seed 0 again
+        ("seed=-1", "seed"),  # JAX would run seed 2**32 - 1
+        ("trials=2147483648", "trials"),
+        ("episodes=[5, 4294967300]", "episodes"),
+        ("devices=9223372036854775808", "devices"),
+    ],
+)
+def test_integers_must_fit_what_jax_takes(tmp_path, override, key):
+    path = _write(tmp_path, "experiment: fig6\n")
+    with pytest.raises(ConfigError) as error:
+        load(path, (override,))
+    assert error.value.key == key
+
+
+def test_the_largest_seed_loads(tmp_path):
+    assert load(_write(tmp_path, "experiment: fig6\n"), ("seed=4294967295",)).seed

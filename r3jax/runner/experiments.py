@@ -72,8 +72,9 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
     """The task and its parameters, with the config's ``task`` overrides.
 
     Raises:
-      ConfigError: for an override that names no parameter or has the wrong
-        shape (key ``task.<name>``).
+      ConfigError: for an override that names no parameter, has the wrong
+        shape or is not finite (key ``task.<name>``), and for a one-step
+        config whose ``target_k`` does not hold one gain per feature.
     """
     if config.task_name == "wam":
         from r3jax.tasks.wam import Wam
@@ -91,7 +92,22 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
             known = ", ".join(params._fields)
             raise ConfigError(source, key, f"unknown task parameter (known: {known})")
         updates[name] = _task_parameter(value, getattr(params, name), source, key)
+    _check_target_gains(config, task, source)
     return task, params._replace(**updates)
+
+
+def _check_target_gains(config: BaseConfig, task, source: str) -> None:
+    """The one-step experiments' ``target_k`` holds one gain per feature
+    (``linear_features``: one per observation dimension, 2 for the plate)."""
+    if not isinstance(config, OneStepConfig):
+        return
+    if len(config.target_k) != task.obs_dim:
+        raise ConfigError(
+            source,
+            "target_k",
+            f"must hold {task.obs_dim} gains, one per feature of the task, "
+            f"got {list(config.target_k)}",
+        )
 
 
 def _task_parameter(value: Any, default: jax.Array, source: str, key: str):

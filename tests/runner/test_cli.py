@@ -214,6 +214,12 @@ BAD_INPUTS = {
         "'task.init_low': must be finite numbers in float32",
     ),
     "seed 2**70": ("experiment: fig6\nseed: 1180591620717411303424\n", (), "'seed'"),
+    "target_k too long": (
+        "experiment: fig5\ntarget_k: [0.5, 0.5, 0.5]\n",
+        (),
+        "'target_k': must hold 2 gains",
+    ),
+    "target_k empty": ("experiment: fig4\ntarget_k: []\n", (), "'target_k'"),
     "task not a number": (
         "experiment: fig6\ntask: {init_low: [true, 0]}\n",
         (),

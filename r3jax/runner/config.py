@@ -50,11 +50,13 @@ class BaseConfig:
         reproduce identical arrays. In [0, 2**32): ``jax.random.key`` keeps
         32 bits, so any other seed would repeat one of these.
       trials: independent repetitions (the paper uses 20, or 10 for Fig. 9).
-      episodes: the values of ``M`` to sweep; each is one compiled cell.
+      episodes: the values of ``M`` to sweep, each once; each is one compiled
+        cell.
       steps: ``N``, steps per episode.
       gamma: discount factor.
       folds: ``K`` of the K-fold IWCV; must divide every ``M``.
-      nu_grid: IWCV candidates for ``nu``, each in [0, 1].
+      nu_grid: IWCV candidates for ``nu``, each in [0, 1], in increasing
+        order without repeats.
       normalizer: IWCV normaliser ``stable`` (the paper's), ``ordinary`` or
         ``pooled``. ``stable`` degenerates with one validation episode per
         fold (DESIGN-NOTES item 2), so the shipped configs use ``pooled``.
@@ -243,6 +245,10 @@ def _validate(config: BaseConfig, source: str) -> None:
             fail("episodes", f"M = {m} is not divisible by K = {config.folds} folds")
     if not config.nu_grid or any(not 0.0 <= nu <= 1.0 for nu in config.nu_grid):
         fail("nu_grid", f"every nu must lie in [0, 1], got {list(config.nu_grid)}")
+    if list(config.nu_grid) != sorted(set(config.nu_grid)):
+        fail("nu_grid", f"must increase, without repeats, got {list(config.nu_grid)}")
+    if len(set(config.episodes)) != len(config.episodes):
+        fail("episodes", f"values repeat: {list(config.episodes)}")
     if config.normalizer not in NORMALIZERS:
         fail(
             "normalizer",

@@ -62,6 +62,17 @@ BAD = {
         "iterations",
         "unknown key",
     ),
+    "nu grid unsorted": (
+        "experiment: fig6\nnu_grid: [0.0, 1.0, 0.5]\n",
+        "nu_grid",
+        "must increase",
+    ),
+    "nu grid repeats": (
+        "experiment: fig4\nnu_grid: [0.0, 0.5, 0.5]\n",
+        "nu_grid",
+        "without repeats",
+    ),
+    "M repeats": ("experiment: fig5\nepisodes: [5, 5]\n", "episodes", "repeat"),
     "unknown normaliser": (
         "experiment: fig6\nnormalizer: median\n",
         "normalizer",

@@ -13,7 +13,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from r3jax.runner.config import ConfigError, load, to_mapping
-from r3jax.runner.store import RunDirectory, RunDirectoryError
+from r3jax.runner.store import RunDirectory, RunDirectoryError, check_run_path
 
 #: Where JAX's persistent compilation cache lives unless --cache-dir or
 #: R3JAX_CACHE_DIR says otherwise; "none" switches the cache off.
@@ -127,6 +127,8 @@ def run(args) -> int:
         raise ConfigError(args.config, "devices", str(error)) from None
     cache = enable_compilation_cache(args.cache_dir)
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
+    if writer:
+        check_run_path(out)
     directory = RunDirectory(out, resolved, force=args.force) if writer else None
     processes = parallel.process_count()
     report(

@@ -32,6 +32,31 @@ class RunDirectoryError(RuntimeError):
     """The run directory cannot be used as asked (the message says why)."""
 
 
+def check_run_path(path: Path) -> None:
+    """Refuse, touching nothing, a ``--out`` that cannot become a run directory.
+
+    ``path`` must be a directory, or not exist below a directory; that
+    directory (the nearest existing one) must be writable.
+
+    Raises:
+      RunDirectoryError: naming ``--out`` and what is wrong.
+    """
+    path = Path(path)
+    where = f"--out {path}"
+    try:
+        existing = path
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir():
+            if existing == path:
+                raise RunDirectoryError(f"{where}: is a file, not a directory")
+            raise RunDirectoryError(f"{where}: {existing} is a file, not a directory")
+    except OSError as error:
+        raise RunDirectoryError(f"{where}: {error.strerror or error}") from None
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise RunDirectoryError(f"{where}: {existing} is not writable")
+
+
 def atomic_write(path: Path, write: Callable, binary: bool = True) -> None:
     """Write ``path`` through ``write(file)`` on a temporary file, then rename."""
     path = Path(path)
@@ -62,6 +87,15 @@ class RunDirectory:
         self.path = Path(path)
         self.config = config
         self.cells_dir = self.path / "cells"
+        try:
+            self._open(force)
+        except OSError as error:
+            raise RunDirectoryError(
+                f"{self.path}: cannot use the run directory ({error.strerror or error})"
+            ) from None
+
+    def _open(self, force: bool) -> None:
+        config = self.config
         existing = self.path / "config.yaml"
         if force and self.path.exists():
             for child in ("summary.json", "arrays.npz"):

@@ -305,3 +305,55 @@ def test_traced_programs_are_stored_and_reused(fig6_run, cache_dir, run, tmp_pat
     first, second = _arrays(out), _arrays(tmp_path / "from-store")
     for key in first:
         np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+
+
+def _refused(status, stderr, *needles):
+    """The bad-input contract: status 2, one line, no traceback."""
+    assert status == 2, stderr
+    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
+    for needle in needles:
+        assert needle in stderr, stderr
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file"])
+def test_out_that_cannot_be_a_directory_is_refused(run, tmp_path, where):
+    config = _config(tmp_path)
+    blocker = tmp_path / "blocker"
+    blocker.write_text("not a directory")
+    out = blocker if where == "a file" else blocker / "deeper" / "run"
+    status, _, stderr = run(config, out)
+    _refused(status, stderr, f"--out {out}", "is a file, not a directory")
+    assert blocker.read_text() == "not a directory"
+
+
+def test_unwritable_out_is_refused(run, tmp_path, monkeypatch):
+    config, parent = _config(tmp_path), tmp_path / "locked"
+    parent.mkdir(mode=0o500)
+    if os.geteuid() == 0:  # root may write anyway: answer as for anyone else
+        access = os.access
+        monkeypatch.setattr(
+            os, "access", lambda p, mode: Path(p) != parent and access(p, mode)
+        )
+    try:
+        status, _, stderr = run(config, parent / "run")
+        _refused(status, stderr, "not writable")
+        assert not (parent / "run").exists()
+    finally:
+        parent.chmod(0o700)
+
+
+def test_a_run_directory_that_cannot_be_created_is_one_line(run, tmp_path, monkeypatch):
+    # What check_run_path cannot foresee (a read-only file system, a race):
+    # the OSError from creating the directory is still the one-line refusal.
+    import pathlib
+
+    out, mkdir = tmp_path / "run", pathlib.Path.mkdir
+
+    def refuse(self, *args, **kwargs):
+        if self == out:
+            raise PermissionError(13, "Permission denied")
+        return mkdir(self, *args, **kwargs)
+
+    monkeypatch.setattr(pathlib.Path, "mkdir", refuse)
+    status, _, stderr = run(_config(tmp_path), out)
+    _refused(status, stderr, "cannot use the run directory", "Permission denied")

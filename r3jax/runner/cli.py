@@ -87,7 +87,11 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
         programs.enable(None)
         return None
     path = Path(cache_dir) if cache_dir else DEFAULT_CACHE_DIR
-    path.mkdir(parents=True, exist_ok=True)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        message = f"--cache-dir {path}: cannot create it ({error.strerror or error})"
+        raise RunDirectoryError(message) from None
     jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

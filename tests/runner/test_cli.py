@@ -357,3 +357,15 @@ def test_a_run_directory_that_cannot_be_created_is_one_line(run, tmp_path, monke
     monkeypatch.setattr(pathlib.Path, "mkdir", refuse)
     status, _, stderr = run(_config(tmp_path), out)
     _refused(status, stderr, "cannot use the run directory", "Permission denied")
+
+
+def test_a_cache_dir_under_a_file_is_refused(tmp_path, capsys):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("")
+    cache = blocker / "cache"
+    status = cli.main(
+        ["run", str(_config(tmp_path)), "--out", str(tmp_path / "run")]
+        + ["--cache-dir", str(cache)]
+    )
+    _refused(status, capsys.readouterr().err, f"--cache-dir {cache}")
+    assert not (tmp_path / "run").exists()

@@ -3,7 +3,7 @@
 Layout of ``runs/<name>/``::
 
     config.yaml        the resolved config (every key, defaults included)
-    cells/M5.npz       raw arrays of one finished cell, with its timings
+    cells/M5.npz       raw arrays of one finished cell, its timings and digest
     arrays.npz         all cells' arrays, keys "<cell>/<name>" (e.g. "M5/nu")
     summary.json       means, standard errors and timings; written last
     *.png              one figure per panel
@@ -14,8 +14,14 @@ half of one. A run is complete exactly when ``summary.json`` exists. Rerunning
 the same config into the same directory skips the cells in ``cells/``; a
 different config there is refused unless ``--force`` is given, which starts the
 directory afresh.
+
+Each cell file carries a SHA-256 digest of its arrays (names, dtypes, shapes
+and bytes); a cell is reused only if it reads back whole and matches its
+digest, and any other cell file (truncated, empty, edited, from an older
+r3jax) is an error naming the file, never silently merged.
 """
 
+import hashlib
 import io
 import json
 import os
@@ -26,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+
+from r3jax.runner import safe_yaml
 
 
 class RunDirectoryError(RuntimeError):
@@ -74,6 +82,17 @@ def atomic_write(path: Path, write: Callable, binary: bool = True) -> None:
         raise
 
 
+def array_digest(arrays: dict[str, np.ndarray]) -> str:
+    """SHA-256 over every array's name, dtype, shape and bytes, by name."""
+    digest = hashlib.sha256()
+    for name in sorted(arrays):
+        array = np.ascontiguousarray(arrays[name])
+        header = json.dumps([name, array.dtype.str, list(array.shape)])
+        digest.update(header.encode())
+        digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
 def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
@@ -102,7 +121,7 @@ class RunDirectory:
                 (self.path / child).unlink(missing_ok=True)
             shutil.rmtree(self.cells_dir, ignore_errors=True)
         elif existing.exists():
-            previous = yaml.safe_load(existing.read_text())
+            previous = self._previous_config(existing)
             if previous != config:
                 changed = sorted(
                     key
@@ -122,6 +141,18 @@ class RunDirectory:
         text = yaml.safe_dump(config, sort_keys=False)
         atomic_write(existing, lambda f: f.write(text), binary=False)
 
+    def _previous_config(self, existing: Path) -> dict:
+        try:
+            previous = safe_yaml.load(safe_yaml.read_text(existing))
+        except (safe_yaml.TextFileError, yaml.YAMLError):
+            previous = None
+        if not isinstance(previous, dict):
+            raise RunDirectoryError(
+                f"{existing} is not a readable r3jax config; pass --force to "
+                "start the run directory afresh, or choose another --out"
+            )
+        return previous
+
     def cell_path(self, name: str) -> Path:
         return self.cells_dir / f"{name}.npz"
 
@@ -134,17 +165,45 @@ class RunDirectory:
             _compile_seconds=np.float64(compile_s),
             _run_seconds=np.float64(run_s),
         )
+        payload["_digest"] = np.asarray(array_digest(payload))
         data = _npz_bytes(payload)
         atomic_write(self.cell_path(name), lambda f: f.write(data))
 
     def load_cell(self, name: str) -> tuple[dict[str, np.ndarray], float, float]:
-        with np.load(self.cell_path(name)) as stored:
-            arrays = {k: stored[k] for k in stored.files if not k.startswith("_")}
-            return (
-                arrays,
-                float(stored["_compile_seconds"]),
-                float(stored["_run_seconds"]),
+        """A finished cell's arrays and timings, verified against its digest.
+
+        Raises:
+          RunDirectoryError: the file cannot be read whole, lacks a key, or
+            does not match its digest; the message names it and says how to
+            recompute it.
+        """
+        path = self.cell_path(name)
+
+        def corrupt(why):
+            return RunDirectoryError(
+                f"{path} is corrupt ({why}); rerun with --force to recompute "
+                "every cell, or delete the file to recompute this one"
             )
+
+        try:
+            with np.load(path) as stored:
+                payload = {key: stored[key] for key in stored.files}
+        except Exception as error:  # noqa: BLE001  (truncated, empty, not npz...)
+            raise corrupt(f"cannot be read: {type(error).__name__}") from None
+        missing = {"_digest", "_compile_seconds", "_run_seconds"} - set(payload)
+        if missing:
+            raise corrupt(f"no {', '.join(sorted(missing))}")
+        digest = payload.pop("_digest")
+        if digest.shape != () or str(digest) != array_digest(payload):
+            raise corrupt("its arrays do not match its digest")
+        arrays = {k: v for k, v in payload.items() if not k.startswith("_")}
+        if not arrays:
+            raise corrupt("no arrays")
+        return (
+            arrays,
+            float(payload["_compile_seconds"]),
+            float(payload["_run_seconds"]),
+        )
 
     def finish(
         self,

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -369,3 +370,47 @@ def test_a_cache_dir_under_a_file_is_refused(tmp_path, capsys):
     )
     _refused(status, capsys.readouterr().err, f"--cache-dir {cache}")
     assert not (tmp_path / "run").exists()
+
+
+def _wrong_shapes(cell):
+    with np.load(cell) as stored:
+        payload = {key: stored[key] for key in stored.files}
+    payload["expected_return"] = payload["expected_return"][:, :1]  # one trial
+    np.savez(cell, **payload)  # the old digest, if any, no longer matches
+
+
+def _without_digest(cell):
+    with np.load(cell) as stored:
+        payload = {key: stored[key] for key in stored.files if key != "_digest"}
+    np.savez(cell, **payload)
+
+
+CORRUPT_CELLS = {
+    "empty": lambda cell: cell.write_bytes(b""),
+    "truncated": lambda cell: cell.write_bytes(cell.read_bytes()[:500]),
+    "not npz": lambda cell: cell.write_bytes(b"garbage" * 100),
+    "wrong shapes": _wrong_shapes,
+    "no digest": _without_digest,
+}
+
+
+@pytest.mark.parametrize("case", sorted(CORRUPT_CELLS))
+def test_a_corrupt_cell_is_refused_not_merged(fig6_run, run, tmp_path, case):
+    config, finished = fig6_run
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    (out / "summary.json").unlink()
+    cell = out / "cells" / "M5.npz"
+    CORRUPT_CELLS[case](cell)
+    status, _, stderr = run(config, out, "--quiet")
+    _refused(status, stderr, str(cell), "corrupt", "--force")
+    assert not (out / "summary.json").exists()
+
+
+def test_an_unreadable_config_in_the_run_directory_is_one_line(fig6_run, run, tmp_path):
+    config, finished = fig6_run
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    (out / "config.yaml").write_bytes(b"\xff\xfe binary")
+    status, _, stderr = run(config, out, "--quiet")
+    _refused(status, stderr, str(out / "config.yaml"), "--force")

@@ -6,6 +6,7 @@ the next run resumes from them), 1 for anything else.
 """
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -102,6 +103,12 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
 
 
 def run(args) -> int:
+    # The run directory's lock is held until the run ends, however it ends.
+    with contextlib.ExitStack() as resources:
+        return _run(args, resources)
+
+
+def _run(args, resources: contextlib.ExitStack) -> int:
     start = time.perf_counter()
     overrides = tuple(args.set) + ((f"devices={args.devices}",) if args.devices else ())
     config = load(args.config, overrides)
@@ -133,7 +140,11 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path("runs") / Path(args.config).stem
     if writer:
         check_run_path(out)
-    directory = RunDirectory(out, resolved, force=args.force) if writer else None
+    directory = (
+        resources.enter_context(RunDirectory(out, resolved, force=args.force))
+        if writer
+        else None
+    )
     processes = parallel.process_count()
     report(
         f"{config.experiment}: run directory {out}, {mesh.devices.size} device(s) "

@@ -34,6 +34,10 @@ import numpy as np
 import yaml
 
 from r3jax.runner import safe_yaml
+from r3jax.runner.lock import DirectoryLock, LockHeld
+
+#: The lock file of a run directory (see :mod:`r3jax.runner.lock`).
+LOCK_NAME = ".lock"
 
 
 class RunDirectoryError(RuntimeError):
@@ -100,12 +104,19 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
 
 
 class RunDirectory:
-    """A run directory bound to one resolved config."""
+    """A run directory bound to one resolved config, locked while open.
+
+    Creating one takes an exclusive lock on ``<path>/.lock`` (refused at once,
+    naming the holder's pid, while another run holds it) before it deletes or
+    writes anything; :meth:`close`, leaving a ``with`` block, or the end of
+    the process releases it.
+    """
 
     def __init__(self, path: Path, config: dict, force: bool = False):
         self.path = Path(path)
         self.config = config
         self.cells_dir = self.path / "cells"
+        self._lock = DirectoryLock(self.path / LOCK_NAME)
         try:
             self._open(force)
         except OSError as error:
@@ -114,8 +125,32 @@ class RunDirectory:
             ) from None
 
     def _open(self, force: bool) -> None:
-        config = self.config
         existing = self.path / "config.yaml"
+        if (
+            not force
+            and not existing.exists()
+            and self.path.exists()
+            and any(child.name != LOCK_NAME for child in self.path.iterdir())
+        ):
+            raise RunDirectoryError(
+                f"{self.path} exists and is not an r3jax run directory; pass --force "
+                "to use it anyway, or choose another --out"
+            )
+        self.path.mkdir(parents=True, exist_ok=True)
+        try:
+            self._lock.acquire()
+        except LockHeld as error:
+            raise RunDirectoryError(
+                f"{self.path}: {error}; wait for it to finish, or choose another --out"
+            ) from None
+        try:
+            self._start(force, existing)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def _start(self, force: bool, existing: Path) -> None:
+        config = self.config
         if force and self.path.exists():
             for child in ("summary.json", "arrays.npz"):
                 (self.path / child).unlink(missing_ok=True)
@@ -133,11 +168,6 @@ class RunDirectory:
                     f"{', '.join(changed)}); pass --force to start it afresh, or "
                     "choose another --out"
                 )
-        elif self.path.exists() and any(self.path.iterdir()):
-            raise RunDirectoryError(
-                f"{self.path} exists and is not an r3jax run directory; pass --force "
-                "to use it anyway, or choose another --out"
-            )
         text = yaml.safe_dump(config, sort_keys=False)
         atomic_write(existing, lambda f: f.write(text), binary=False)
 
@@ -152,6 +182,16 @@ class RunDirectory:
                 "start the run directory afresh, or choose another --out"
             )
         return previous
+
+    def close(self) -> None:
+        """Release the directory's lock (the process's exit releases it too)."""
+        self._lock.release()
+
+    def __enter__(self) -> "RunDirectory":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def cell_path(self, name: str) -> Path:
         return self.cells_dir / f"{name}.npz"

@@ -12,6 +12,7 @@ import pytest
 
 from r3jax.runner import cli, experiments
 from tests.runner.test_config import _laughs
+from tests.runner.test_store import HOLDER
 
 REPO = Path(__file__).parents[2]
 TINY = """\
@@ -414,3 +415,25 @@ def test_an_unreadable_config_in_the_run_directory_is_one_line(fig6_run, run, tm
     (out / "config.yaml").write_bytes(b"\xff\xfe binary")
     status, _, stderr = run(config, out, "--quiet")
     _refused(status, stderr, str(out / "config.yaml"), "--force")
+
+
+def test_a_run_directory_held_by_another_run_is_refused(fig6_run, run, tmp_path):
+    config, _ = fig6_run
+    out = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(out)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+    try:
+        assert holder.stdout.readline() == "held\n"
+        status, _, stderr = run(config, out, "--quiet")
+        _refused(status, stderr, "another run", f"pid {holder.pid}", str(out))
+        assert not (out / "cells").exists()
+    finally:
+        holder.kill()  # SIGKILL: the lock goes with the process
+        holder.wait()
+    status, _, stderr = run(config, out, "--quiet", "--force")
+    assert status == 0, stderr
+    assert (out / "summary.json").exists()

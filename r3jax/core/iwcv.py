@@ -23,9 +23,10 @@ where ``R(d)`` is the untransformed return (item 3). The normaliser
 * ``"pooled"``: one self-normalised average over the validation episodes of all
   folds, ``J = sum_k sum_{d in k} R w / sum_k sum_{d in k} w``.
 
-``nu_hat = argmax_nu J(nu)``, ties going to the smallest ``nu``
-(:func:`select_nu`). All ``G x K`` fits and scores are vectorised: one call, no
-Python loop over ``nu`` or folds.
+``nu_hat = argmax_nu J(nu)``, ties going to the smallest ``nu`` whatever the
+grid's order, and a non-finite score never chosen (:func:`select_nu`). All
+``G x K`` fits and scores are vectorised: one call, no Python loop over ``nu``
+or folds.
 """
 
 from functools import partial
@@ -34,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from r3jax.core import checks
 from r3jax.core.aiw import SIGMA_FLOOR, log_em_weights, solve_weighted_stats
 from r3jax.core.stats import EpisodeStats, episode_stats, trajectory_log_likelihood
 
@@ -246,12 +248,32 @@ def iwcv_scores(
 def select_nu(scores: jax.Array, nu_grid: jax.Array) -> jax.Array:
     """``argmax_nu J(nu)``, ties going to the smallest ``nu``.
 
+    Args:
+      scores: ``[G]`` IWCV scores, e.g. from :func:`iwcv_scores`.
+      nu_grid: ``[G]`` the candidates they score, in any order.
+
     Scores within ``64 eps |max|`` of the maximum count as tied. Real ties are
     common: while every buffered episode is on-policy (the first iteration) all
     importance weights are 1, every ``nu`` yields the same fit, and the scores
     differ only by rounding. Taking the least flattening then keeps the choice
     reproducible across backends, and prefers the lower-variance estimator.
+
+    A non-finite score (NaN, or an overflowed ``+-inf``) never wins: it counts
+    as ``-inf``, as does the score of a NaN ``nu``. If no score is finite, all
+    candidates tie and the smallest finite ``nu`` is returned (the least
+    flattening: NIW when the grid holds 0); NaN only if no ``nu`` is finite.
+
+    Raises:
+      ValueError: if the shapes differ or are not ``[G]`` (checked at trace
+        time).
     """
-    best = jnp.max(scores)
+    (size,) = checks.shape("scores", scores, (None,))
+    checks.shape("nu_grid", nu_grid, (size,))
+    scores, nu_grid = jnp.asarray(scores), jnp.asarray(nu_grid)
+    candidate = jnp.isfinite(nu_grid)
+    valid = candidate & jnp.isfinite(scores)
+    best = jnp.max(jnp.where(valid, scores, -jnp.inf))
     tolerance = 64 * jnp.finfo(scores.dtype).eps * jnp.abs(best)
-    return nu_grid[jnp.argmax(scores >= best - tolerance)]
+    tied = jnp.where(jnp.any(valid), valid & (scores >= best - tolerance), candidate)
+    smallest = jnp.min(jnp.where(tied, nu_grid, jnp.inf))
+    return jnp.where(jnp.any(tied), smallest, jnp.nan).astype(nu_grid.dtype)

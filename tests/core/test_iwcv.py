@@ -149,3 +149,33 @@ def test_select_nu_breaks_rounding_ties_toward_small_nu():
     assert float(select_nu(flat, grid)) == 0.0
     peaked = jnp.array([-3.0, -2.0, -1.0, -2.0, -3.0])
     assert float(select_nu(peaked, grid)) == 0.5
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_select_nu_never_picks_a_non_finite_score(jit):
+    from r3jax.core.iwcv import select_nu
+
+    select = jax.jit(select_nu) if jit else select_nu
+    grid = jnp.array([0.0, 0.5, 1.0])
+    assert float(select(jnp.array([jnp.nan, -1.0, -2.0]), grid)) == 0.5
+    assert float(select(jnp.array([-3.0, jnp.inf, -2.0]), grid)) == 1.0
+    nan_nu = jnp.array([0.0, jnp.nan, 1.0])
+    assert float(select(jnp.array([-3.0, 0.0, -2.0]), nan_nu)) == 1.0
+    # Nothing finite: every candidate ties, and the least flattening wins.
+    unsorted = jnp.array([0.5, 0.25, 1.0])
+    assert float(select(jnp.full(3, jnp.nan), unsorted)) == 0.25
+    assert np.isnan(select(jnp.full(3, jnp.nan), jnp.full(3, jnp.nan)))
+
+
+@pytest.mark.parametrize("jit", [False, True])
+def test_select_nu_ties_go_to_the_smallest_nu_in_any_grid_order(jit):
+    from r3jax.core.iwcv import select_nu
+
+    select = jax.jit(select_nu) if jit else select_nu
+    flat = jnp.array([-0.0882179, -0.08821791, -0.0882179, -0.08821789, -0.0882179])
+    descending = jnp.linspace(1.0, 0.0, 5)
+    assert float(select(flat, descending)) == 0.0
+    shuffled = jnp.array([0.5, 1.0, 0.0, 0.25, 0.75])
+    assert float(select(jnp.array([-1.0, -2.0, -1.0, -1.0, -3.0]), shuffled)) == 0.0
+    with pytest.raises(ValueError, match="nu_grid must have shape"):
+        select(flat, descending[:4])

@@ -27,8 +27,19 @@ where ``R(d)`` is the untransformed return (item 3). The normaliser
 grid's order, and a non-finite score never chosen (:func:`select_nu`). All
 ``G x K`` fits and scores are vectorised: one call, no Python loop over ``nu``
 or folds.
+
+Input contract of :func:`iwcv_scores` (:mod:`r3jax.core.checks`): with
+concrete arguments (outside ``jit``) it raises ``ValueError`` naming the
+argument for ``K < 2``, fold ids that are not integers or (for used episodes)
+lie outside ``[0, K)``, NaN or infinite entries, ``nu`` outside [0, 1], or
+wrong shapes. Under ``jit`` or ``vmap`` only shapes and dtypes are checked,
+at trace time; input the checks would have refused gives NaN scores instead
+of zeros or finite wrong ones, and :func:`select_nu` passes over them.
+:func:`iwcv_scores_from_stats`, which the compiled learning loop calls,
+checks nothing.
 """
 
+import operator
 from functools import partial
 
 import jax
@@ -220,29 +231,84 @@ def iwcv_scores(
         that generated it.
       log_w_current: ``[E]`` log importance weights toward the current policy
         ``theta_L``, flattened by ``nu`` inside the fits.
-      fold_ids: ``[E]`` ints in ``[0, K)``, e.g. from :func:`stratified_folds`.
-      nu_grid: ``[G]`` candidate flattening parameters.
-      K: number of folds (static).
+      fold_ids: ``[E]`` integers in ``[0, K)``, e.g. from
+        :func:`stratified_folds`; those of masked-out episodes are ignored.
+      nu_grid: ``[G]`` candidate flattening parameters in [0, 1], any order.
+      K: number of folds, at least 2 (static).
       normalizer: ``"stable"``, ``"ordinary"`` or ``"pooled"`` (module doc).
       mask: optional ``[E]`` booleans switching episodes off.
       sigma_floor: lower bound on the fitted ``sigma``.
 
+    Every entry of the six ``[E...]`` float arrays must be finite, masked out
+    or not (a masked-out entry still enters the sums, with weight zero).
+
     Returns:
-      ``[G]`` IWCV estimates of ``J(theta_{L+1}(nu))``.
+      ``[G]`` IWCV estimates of ``J(theta_{L+1}(nu))``. Under ``jit``, where
+      values cannot be checked, every score is NaN if an entry of those arrays
+      is not finite or a used fold id lies outside ``[0, K)``, and the score
+      of a non-finite ``nu`` is NaN: :func:`select_nu` never chooses a NaN.
+
+    Raises:
+      ValueError: naming the argument, for ``K < 2``, an unknown normaliser,
+        wrong shapes, non-integer fold ids or a non-boolean mask (also under
+        ``jit``), and, for each argument that is concrete, non-finite entries,
+        fold ids outside ``[0, K)`` or ``nu`` outside [0, 1].
     """
-    return iwcv_scores_from_stats(
+    try:
+        num_folds = operator.index(K)
+    except TypeError:
+        raise ValueError(f"K must be an integer, got {K!r}") from None
+    if num_folds < 2:
+        raise ValueError(f"K must be at least 2 folds, got K = {K}")
+    if normalizer not in NORMALIZERS:
+        raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {normalizer!r}")
+    per_episode = {
+        "returns_fit": returns_fit,
+        "returns_eval": returns_eval,
+        "log_p_behaviour": log_p_behaviour,
+        "log_w_current": log_w_current,
+    }
+    num_episodes, num_steps, _ = checks.shape("phi", phi, (None, None, None))
+    checks.shape("actions", actions, (num_episodes, num_steps))
+    for name, x in {**per_episode, "fold_ids": fold_ids}.items():
+        checks.shape(name, x, (num_episodes,))
+    checks.shape("nu_grid", nu_grid, (None,))
+    if mask is not None:
+        checks.shape("mask", mask, (num_episodes,))
+        checks.booleans("mask", mask)
+    checks.fold_ids("fold_ids", fold_ids, num_folds, mask)
+    for name, x in {"phi": phi, "actions": actions, **per_episode}.items():
+        checks.finite(name, x)
+    checks.in_unit_interval("nu_grid", nu_grid)
+    nu_grid = jnp.asarray(nu_grid)
+    scores = iwcv_scores_from_stats(
         episode_stats(phi, actions),
         returns_fit,
         returns_eval,
         log_p_behaviour,
         log_w_current,
         fold_ids,
-        jnp.asarray(nu_grid),
-        num_folds=K,
+        nu_grid,
+        num_folds=num_folds,
         normalizer=normalizer,
         mask=mask,
         sigma_floor=sigma_floor,
     )
+    usable = _usable(
+        (phi, actions, *per_episode.values()), fold_ids, mask, nu_grid, num_folds
+    )
+    return jnp.where(usable, scores, jnp.nan)
+
+
+@partial(jax.jit, static_argnames="num_folds")
+def _usable(arrays, fold_ids, mask, nu_grid, num_folds):
+    """``[G]``: whether each score was computed from usable input (the
+    traced counterpart of :func:`iwcv_scores`'s value checks)."""
+    used = jnp.ones(fold_ids.shape, bool) if mask is None else mask
+    ok = jnp.all(~used | ((fold_ids >= 0) & (fold_ids < num_folds)))
+    for x in arrays:
+        ok &= jnp.all(jnp.isfinite(x))
+    return ok & jnp.isfinite(nu_grid)
 
 
 def select_nu(scores: jax.Array, nu_grid: jax.Array) -> jax.Array:

@@ -151,6 +151,111 @@ def test_select_nu_breaks_rounding_ties_toward_small_nu():
     assert float(select_nu(peaked, grid)) == 0.5
 
 
+def _problem_args(seed=16, num_episodes=10):
+    p = random_problem(seed=seed, num_episodes=num_episodes)
+    return dict(
+        phi=p["phi"],
+        actions=p["actions"],
+        returns_fit=p["returns_fit"],
+        returns_eval=p["returns_eval"],
+        log_p_behaviour=p["log_p_behaviour"],
+        log_w_current=p["log_w"],
+        fold_ids=np.asarray(_folds(num_episodes, 5)),
+        nu_grid=GRID,
+    )
+
+
+def _with(args, name, index, value):
+    changed = dict(args)
+    changed[name] = np.array(args[name], dtype=np.result_type(args[name], value))
+    changed[name][index] = value
+    return changed
+
+
+BAD_IWCV_ARGS = {
+    "fold id K": (lambda a: _with(a, "fold_ids", 3, 5), "fold_ids"),
+    "fold id negative": (lambda a: _with(a, "fold_ids", 0, -1), "fold_ids"),
+    "fold ids float": (
+        lambda a: {**a, "fold_ids": a["fold_ids"] + 0.5},
+        "fold_ids must be integers",
+    ),
+    "NaN returns_fit": (lambda a: _with(a, "returns_fit", 2, np.nan), "returns_fit"),
+    "inf returns_eval": (lambda a: _with(a, "returns_eval", 2, np.inf), "returns_eval"),
+    "NaN log_p_behaviour": (
+        lambda a: _with(a, "log_p_behaviour", 0, np.nan),
+        "log_p_behaviour",
+    ),
+    "-inf log_w_current": (
+        lambda a: _with(a, "log_w_current", 1, -np.inf),
+        "log_w_current",
+    ),
+    "inf phi": (lambda a: _with(a, "phi", (0, 0, 0), np.inf), "phi"),
+    "NaN nu": (lambda a: _with(a, "nu_grid", 2, np.nan), "nu_grid"),
+    "nu above 1": (lambda a: _with(a, "nu_grid", 2, 1.5), "nu_grid"),
+    "short returns": (
+        lambda a: {**a, "returns_eval": a["returns_eval"][:-1]},
+        "returns_eval must have shape",
+    ),
+    "grid not 1-D": (lambda a: {**a, "nu_grid": GRID[None]}, "nu_grid must have"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_IWCV_ARGS))
+def test_iwcv_rejects_bad_concrete_input_naming_the_argument(case):
+    change, message = BAD_IWCV_ARGS[case]
+    with pytest.raises(ValueError, match=message):
+        iwcv_scores(**change(_problem_args()), K=5, normalizer="pooled")
+
+
+@pytest.mark.parametrize("folds", [1, 0])
+def test_iwcv_rejects_fewer_than_two_folds(folds):
+    args = {**_problem_args(), "fold_ids": np.zeros(10, np.int32)}
+    with pytest.raises(ValueError, match="K must be at least 2"):
+        iwcv_scores(**args, K=folds)
+
+
+def test_fold_ids_of_masked_out_episodes_are_ignored():
+    args, mask = _problem_args(), np.arange(10) != 4
+    reference_scores = iwcv_scores(**args, K=5, normalizer="pooled", mask=mask)
+    marked = _with(args, "fold_ids", 4, -1)  # a sentinel where nothing is used
+    scores = iwcv_scores(**marked, K=5, normalizer="pooled", mask=mask)
+    np.testing.assert_array_equal(scores, reference_scores)
+
+
+@pytest.fixture(scope="module")
+def jitted_iwcv():
+    return jax.jit(iwcv_scores, static_argnames=("K", "normalizer"))
+
+
+@pytest.mark.parametrize(
+    "case", ["fold id K", "NaN returns_fit", "inf phi", "-inf log_w_current"]
+)
+def test_under_jit_bad_input_gives_nan_scores_not_finite_ones(jitted_iwcv, case):
+    change, _ = BAD_IWCV_ARGS[case]
+    scores = jitted_iwcv(**change(_problem_args()), K=5, normalizer="pooled")
+    assert scores.shape == GRID.shape and np.all(np.isnan(scores))
+
+
+def test_under_jit_a_nan_nu_scores_nan_and_is_never_chosen(jitted_iwcv):
+    from r3jax.core.iwcv import select_nu
+
+    args = _problem_args()
+    good = jitted_iwcv(**args, K=5, normalizer="pooled")
+    bad = jitted_iwcv(**_with(args, "nu_grid", 2, np.nan), K=5, normalizer="pooled")
+    assert np.isnan(bad[2])
+    np.testing.assert_array_equal(np.delete(bad, 2), np.delete(good, 2))
+    chosen = select_nu(bad, _with(args, "nu_grid", 2, np.nan)["nu_grid"])
+    assert np.isfinite(chosen)
+
+
+def test_under_jit_shapes_and_dtypes_are_still_checked(jitted_iwcv):
+    args = _problem_args()
+    with pytest.raises(ValueError, match="fold_ids must be integers"):
+        jitted_iwcv(**{**args, "fold_ids": args["fold_ids"] * 1.0}, K=5)
+    with pytest.raises(ValueError, match="log_w_current must have shape"):
+        jitted_iwcv(**{**args, "log_w_current": args["log_w_current"][:3]}, K=5)
+
+
 @pytest.mark.parametrize("jit", [False, True])
 def test_select_nu_never_picks_a_non_finite_score(jit):
     from r3jax.core.iwcv import select_nu

@@ -20,11 +20,21 @@ nothing is weighted). ``sigma`` is floored at ``sigma_floor`` (DESIGN-NOTES
 item 7): without a floor RWR can collapse ``sigma`` to zero, after which the
 importance weights of every older episode under-flow and the policy stops
 exploring.
+
+Input contract of :func:`aiw_fit` (:mod:`r3jax.core.checks`): with concrete
+arguments (outside ``jit``) a wrong shape, a non-finite entry, ``nu`` outside
+[0, 1] or a non-positive ``sigma_floor`` raises ``ValueError`` naming the
+argument. Under ``jit`` or ``vmap`` only shapes and dtypes are checked, at
+trace time, and non-finite input gives NaN ``k`` and ``sigma``, never a finite
+fit computed from it. :func:`fit_from_stats`, which the compiled learning loop
+calls, checks nothing.
 """
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
+from r3jax.core import checks
 from r3jax.core.stats import EpisodeStats, episode_stats
 
 #: Default lower bound on the learned exploration noise ``sigma``.
@@ -159,6 +169,17 @@ def fit_from_stats(
 
 
 @jax.jit
+def _aiw_fit(phi, actions, returns, log_w, nu, mask, sigma_floor):
+    k, sigma = fit_from_stats(
+        episode_stats(phi, actions), returns, log_w, nu, mask, sigma_floor
+    )
+    # Non-finite input gives NaN, never a finite fit that looks valid.
+    usable = jnp.isfinite(nu) & jnp.isfinite(sigma_floor)
+    for x in (phi, actions, returns, log_w):
+        usable &= jnp.all(jnp.isfinite(x))
+    return jnp.where(usable, k, jnp.nan), jnp.where(usable, sigma, jnp.nan)
+
+
 def aiw_fit(
     phi: jax.Array,
     actions: jax.Array,
@@ -168,25 +189,56 @@ def aiw_fit(
     mask: jax.Array | None = None,
     sigma_floor: float | jax.Array = SIGMA_FLOOR,
 ) -> tuple[jax.Array, jax.Array]:
-    """The AIW regression of Eq. (7) for one subsystem.
+    """The AIW regression of Eq. (7) for one subsystem (jitted).
 
     Args:
       phi: ``[E, N, b]`` features of the visited states.
       actions: ``[E, N]`` actions as drawn.
-      returns: ``[E]`` non-negative EM weights ``R'(d)`` (Eq. (9)).
+      returns: ``[E]`` EM weights ``R'(d)`` (Eq. (9)); entries ``<= 0`` get
+        zero weight.
       log_w: ``[E]`` ``log P(d; theta_target) - log P(d; theta_behaviour)``.
-      nu: scalar flattening parameter; 0 is NIW, 1 is IW. ``jax.vmap`` over
-        ``nu`` fits a whole grid at once.
+      nu: scalar flattening parameter in [0, 1]; 0 is NIW, 1 is IW.
+        ``jax.vmap`` over ``nu`` fits a whole grid at once.
       mask: optional ``[E]`` booleans switching episodes off (fixed-capacity
         buffers).
-      sigma_floor: lower bound on the returned ``sigma``.
+      sigma_floor: positive lower bound on the returned ``sigma``.
+
+    Every entry of ``phi``, ``actions``, ``returns`` and ``log_w`` must be
+    finite, masked out or not (a masked-out entry still enters the sums, with
+    weight zero, and ``0 * nan`` is NaN).
 
     Returns:
-      ``(k [b], sigma [])``, never NaN.
+      ``(k [b], sigma [])``. Finite for finite inputs whose weighted sums stay
+      within the dtype's range (``|phi|`` near ``1e19`` overflows float32's
+      Gram matrix and gives NaN); NaN, both of them, whenever ``nu``,
+      ``sigma_floor`` or any entry of the arrays is NaN or infinite.
+
+    Raises:
+      ValueError: naming the argument, for a wrong shape or mask dtype
+        (checked also under ``jit``/``vmap``), and, for each argument that is
+        concrete (not traced), for non-finite entries, ``nu`` outside [0, 1]
+        or a ``sigma_floor`` that is not positive.
     """
-    return fit_from_stats(
-        episode_stats(phi, actions), returns, log_w, nu, mask, sigma_floor
-    )
+    num_episodes, num_steps, _ = checks.shape("phi", phi, (None, None, None))
+    checks.shape("actions", actions, (num_episodes, num_steps))
+    for name, x in (("returns", returns), ("log_w", log_w)):
+        checks.shape(name, x, (num_episodes,))
+    checks.shape("nu", nu, ())
+    if mask is not None:
+        checks.shape("mask", mask, (num_episodes,))
+        checks.booleans("mask", mask)
+    for name, x in (
+        ("phi", phi),
+        ("actions", actions),
+        ("returns", returns),
+        ("log_w", log_w),
+    ):
+        checks.finite(name, x)
+    checks.in_unit_interval("nu", nu)
+    checks.finite("sigma_floor", sigma_floor)
+    if checks.is_concrete(sigma_floor) and not np.all(np.asarray(sigma_floor) > 0):
+        raise ValueError(f"sigma_floor must be positive, got {sigma_floor}")
+    return _aiw_fit(phi, actions, returns, log_w, nu, mask, sigma_floor)
 
 
 def effective_sample_size(log_w: jax.Array, mask: jax.Array | None = None) -> jax.Array:

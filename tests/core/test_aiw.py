@@ -123,3 +123,65 @@ def test_solve_spd_matches_numpy(x64, size):
     np.testing.assert_allclose(
         got, np.linalg.solve(matrices, rhs[..., None])[..., 0], rtol=1e-9, atol=1e-10
     )
+
+
+def _args(seed=9):
+    p = random_problem(seed=seed)
+    return dict(
+        phi=p["phi"],
+        actions=p["actions"],
+        returns=p["returns_fit"],
+        log_w=p["log_w"],
+        nu=0.5,
+    )
+
+
+def _poisoned(name, index, value):
+    args = _args()
+    args[name] = np.array(args[name], dtype=float)
+    args[name][index] = value
+    return args
+
+
+NON_FINITE = [
+    ("returns", 3, np.nan),
+    ("returns", 3, np.inf),
+    ("log_w", 0, np.inf),
+    ("log_w", 0, -np.inf),
+    ("phi", (1, 2, 0), np.nan),
+    ("actions", (0, 0), -np.inf),
+]
+
+
+@pytest.mark.parametrize(("name", "index", "value"), NON_FINITE)
+def test_non_finite_concrete_input_raises_naming_the_argument(name, index, value):
+    with pytest.raises(ValueError, match=f"{name} must be finite"):
+        aiw_fit(**_poisoned(name, index, value))
+
+
+@pytest.mark.parametrize(("name", "index", "value"), NON_FINITE)
+def test_under_jit_non_finite_input_gives_nan_never_a_finite_fit(name, index, value):
+    k, sigma = jax.jit(aiw_fit)(**_poisoned(name, index, value))
+    assert np.all(np.isnan(k)) and np.isnan(sigma)
+
+
+def test_nu_and_sigma_floor_are_checked_when_concrete():
+    for nu in (np.nan, 1.5, -0.1):
+        with pytest.raises(ValueError, match="nu"):
+            aiw_fit(**{**_args(), "nu": nu})
+    with pytest.raises(ValueError, match="sigma_floor must be positive"):
+        aiw_fit(**_args(), sigma_floor=0.0)
+    with pytest.raises(ValueError, match="mask must be booleans"):
+        aiw_fit(**_args(), mask=np.ones(10))
+    with pytest.raises(ValueError, match="actions must have shape"):
+        aiw_fit(**{**_args(), "actions": _args()["actions"][:, :-1]})
+
+
+def test_vmap_over_a_grid_with_a_nan_nu_gives_nan_for_it_alone():
+    args = _args()
+    grid = jnp.array([0.0, jnp.nan, 1.0])
+    ks, sigmas = jax.vmap(lambda nu: aiw_fit(**{**args, "nu": nu}))(grid)
+    assert np.all(np.isnan(ks[1])) and np.isnan(sigmas[1])
+    assert np.all(np.isfinite(ks[0::2])) and np.all(np.isfinite(sigmas[0::2]))
+    k, _ = aiw_fit(**{**args, "nu": 1.0})
+    np.testing.assert_allclose(ks[2], k, rtol=1e-5, atol=1e-6)  # float32

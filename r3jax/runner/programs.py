@@ -19,7 +19,6 @@ same StableHLO that tracing produces.
 import hashlib
 import json
 import os
-import tempfile
 import warnings
 from collections.abc import Callable
 from functools import cache
@@ -33,6 +32,7 @@ from r3jax.core.policy import GaussianPolicy
 from r3jax.core.stats import EpisodeStats
 from r3jax.learn.buffer import Buffer
 from r3jax.learn.r3 import Hyperparams, Metrics, TrainState
+from r3jax.runner.store import atomic_write
 from r3jax.tasks.plate import PlateParams
 
 _directory: Path | None = None
@@ -137,11 +137,7 @@ def lower(
             return jax.jit(exported.call).lower(*args)
         exported = jax.export.export(jitted)(*args)
         data = exported.serialize()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
+        atomic_write(path, lambda handle: handle.write(data))
         return jax.jit(exported.call).lower(*args)
     except Exception as error:  # noqa: BLE001  (any failure: trace as usual)
         warnings.warn(

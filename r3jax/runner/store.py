@@ -27,6 +27,7 @@ import json
 import os
 import shutil
 import tempfile
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -69,12 +70,37 @@ def check_run_path(path: Path) -> None:
         raise RunDirectoryError(f"{where}: {existing} is not writable")
 
 
+_UMASK_LOCK = threading.Lock()
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it where Linux allows."""
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    # Elsewhere it can only be read by setting it: briefly to the strictest
+    # mask, so that a file another thread creates meanwhile is never looser.
+    with _UMASK_LOCK:
+        mask = os.umask(0o777)
+        os.umask(mask)
+    return mask
+
+
 def atomic_write(path: Path, write: Callable, binary: bool = True) -> None:
-    """Write ``path`` through ``write(file)`` on a temporary file, then rename."""
+    """Write ``path`` through ``write(file)`` on a temporary file, then rename.
+
+    The file gets the mode any tool's new file gets, ``0o666 & ~umask``
+    (``tempfile.mkstemp`` alone would leave it ``0o600``).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb" if binary else "w") as handle:
             write(handle)
             handle.flush()

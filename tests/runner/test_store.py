@@ -2,10 +2,12 @@
 
 import os
 import signal
+import stat
 import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from r3jax.runner.store import RunDirectory, RunDirectoryError
@@ -84,3 +86,33 @@ def test_a_directory_holding_only_a_lock_file_is_a_fresh_run_directory(tmp_path)
     (out / ".lock").write_text("12345\n")
     with RunDirectory(out, CONFIG):
         assert (out / "config.yaml").exists()
+
+
+@pytest.fixture
+def umask_027():
+    previous = os.umask(0o027)
+    yield
+    os.umask(previous)
+
+
+def test_files_get_the_mode_the_umask_allows(tmp_path, umask_027):
+    out = tmp_path / "run"
+    with RunDirectory(out, CONFIG) as directory:
+        directory.save_cell("M5", {"x": np.zeros(3)}, 1.0, 2.0)
+    for path in (out / "config.yaml", out / "cells" / "M5.npz"):
+        assert stat.S_IMODE(path.stat().st_mode) == 0o640, path
+
+
+def test_stored_programs_get_the_mode_the_umask_allows(tmp_path, umask_027):
+    import jax.numpy as jnp
+
+    from r3jax.runner import programs
+
+    previous = programs._directory
+    programs.enable(tmp_path / "programs")
+    try:
+        programs.lower(lambda x: x + 1, (jnp.ones(2),), {"test": "umask"})
+    finally:
+        programs._directory = previous
+    (stored,) = (tmp_path / "programs").glob("*.jaxexport")
+    assert stat.S_IMODE(stored.stat().st_mode) == 0o640

@@ -13,7 +13,7 @@ renamed, so a crash or Ctrl-C leaves either the old file or the new one, never
 half of one. A run is complete exactly when ``summary.json`` exists. Rerunning
 the same config into the same directory skips the cells in ``cells/``; a
 different config there is refused unless ``--force`` is given, which starts the
-directory afresh.
+directory afresh (removing its results and, in a run directory, its PNGs).
 
 Each cell file carries a SHA-256 digest of its arrays (names, dtypes, shapes
 and bytes); a cell is reused only if it reads back whole and matches its
@@ -177,7 +177,10 @@ class RunDirectory:
 
     def _start(self, force: bool, existing: Path) -> None:
         config = self.config
-        if force and self.path.exists():
+        if force:
+            if existing.exists():  # a run directory: its plots are the runner's
+                for png in self.path.glob("*.png"):
+                    png.unlink(missing_ok=True)
             for child in ("summary.json", "arrays.npz"):
                 (self.path / child).unlink(missing_ok=True)
             shutil.rmtree(self.cells_dir, ignore_errors=True)

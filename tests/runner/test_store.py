@@ -116,3 +116,19 @@ def test_stored_programs_get_the_mode_the_umask_allows(tmp_path, umask_027):
         programs._directory = previous
     (stored,) = (tmp_path / "programs").glob("*.jaxexport")
     assert stat.S_IMODE(stored.stat().st_mode) == 0o640
+
+
+def test_force_removes_the_plots_of_an_earlier_run(tmp_path):
+    out = tmp_path / "run"
+    with RunDirectory(out, {"experiment": "fig4"}):
+        (out / "fig4a_true_return.png").write_bytes(b"an earlier plot")
+    with RunDirectory(out, CONFIG, force=True):
+        assert not list(out.glob("*.png"))
+
+
+def test_force_keeps_the_pngs_of_a_directory_that_is_no_run_directory(tmp_path):
+    out = tmp_path / "pictures"
+    out.mkdir()
+    (out / "holiday.png").write_bytes(b"not ours")
+    with RunDirectory(out, CONFIG, force=True):
+        assert (out / "holiday.png").read_bytes() == b"not ours"

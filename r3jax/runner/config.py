@@ -65,9 +65,10 @@ class BaseConfig:
       sigma_floor: lower bound on every learned ``sigma``.
       task: overrides of the task's parameters, by field name (for the plate:
         ``init_low``/``init_high`` bound the initial state ``(x, xdot)``).
-      devices: shard the trial axis over this many devices; ``auto`` (the
-        default) uses every accelerator, or one CPU device per core (at
-        most one per trial) on a CPU-only machine (see :mod:`r3jax.runner.parallel`).
+      devices: shard the trial axis over this many devices, at most one per
+        trial; ``auto`` (the default) uses every accelerator, or one CPU
+        device per core (at most one per trial) on a CPU-only machine (see
+        :mod:`r3jax.runner.parallel`).
     """
 
     experiment: str
@@ -261,6 +262,12 @@ def _validate(config: BaseConfig, source: str) -> None:
         fail("devices", f"must be 'auto' or a positive integer, got {config.devices!r}")
     if isinstance(config.devices, int) and config.devices < 1:
         fail("devices", f"must be 'auto' or a positive integer, got {config.devices}")
+    if isinstance(config.devices, int) and config.devices > config.trials:
+        fail(
+            "devices",
+            f"{config.devices} devices for {config.trials} trials: at most one "
+            "device per trial (the others would only compute padding)",
+        )
     if isinstance(config, OneStepConfig):
         positive("target_sigma")
         if config.perturbation < 0:

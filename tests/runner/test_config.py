@@ -73,6 +73,11 @@ BAD = {
         "without repeats",
     ),
     "M repeats": ("experiment: fig5\nepisodes: [5, 5]\n", "episodes", "repeat"),
+    "devices beyond trials": (
+        "experiment: fig6\ntrials: 3\ndevices: 1000\n",
+        "devices",
+        "at most one device per trial",
+    ),
     "unknown normaliser": (
         "experiment: fig6\nnormalizer: median\n",
         "normalizer",

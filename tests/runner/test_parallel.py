@@ -143,7 +143,7 @@ def test_more_devices_than_exist_is_a_config_error(workdir):
     env = _env()
     env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=1"
     result = subprocess.run(
-        _command(workdir, "many", "--devices", "4"),
+        _command(workdir, "many", "--devices", "3"),
         capture_output=True,
         text=True,
         env=env,

@@ -26,12 +26,42 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"r3jax: error: {message}\n")
 
 
+#: ``--help`` text: plain words (the module docstring is reST).
+DESCRIPTION = (
+    "Reward-weighted Regression with sample Reuse (Hachiya, Peters and "
+    "Sugiyama 2009): run the paper's experiments from YAML configs."
+)
+EXIT_STATUS = (
+    "exit status: 0 on success; 2 for a bad config or command line (one line "
+    "on stderr naming the file and key, and no run directory created); 130 "
+    "after Ctrl-C (finished cells are kept, and the next run resumes from "
+    "them); 1 for anything else."
+)
+
+
+def _non_empty(text: str) -> str:
+    if not text:
+        raise argparse.ArgumentTypeError("must not be empty")
+    return text
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="r3jax", description=__doc__.split("\n")[0])
+    parser = _Parser(prog="r3jax", description=DESCRIPTION, epilog=EXIT_STATUS)
     commands = parser.add_subparsers(dest="command", required=True)
-    run = commands.add_parser("run", help="run the experiment a YAML config describes")
+    run = commands.add_parser(
+        "run",
+        help="run the experiment a YAML config describes",
+        description="Run the experiment a YAML config describes into a run "
+        "directory (see README, The runner).",
+        epilog=EXIT_STATUS,
+    )
     run.add_argument("config", help="path of a YAML config (see configs/)")
-    run.add_argument("--out", help="run directory (default: runs/<config name>)")
+    run.add_argument(
+        "--out",
+        type=_non_empty,
+        metavar="DIR",
+        help="run directory (default: runs/<config name>)",
+    )
     run.add_argument(
         "--set",
         action="append",
@@ -47,13 +77,17 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "--cache-dir",
         default=os.environ.get("R3JAX_CACHE_DIR"),
+        metavar="DIR",
         help=f"JAX compilation cache (default {DEFAULT_CACHE_DIR}; "
         "'none' disables; env R3JAX_CACHE_DIR)",
     )
     run.add_argument(
         "--devices",
-        help="shard trials over 'auto' or N devices "
-        "(overrides the config's devices key)",
+        type=_non_empty,
+        metavar="auto|N",
+        help="shard trials over 'auto' or N devices, N at most the number of "
+        "trials (overrides the config's devices key); on a CPU-only machine "
+        "r3jax creates N CPU devices, whatever the number of cores",
     )
     run.add_argument("--quiet", action="store_true", help="print only the final table")
     group = run.add_argument_group(
@@ -110,7 +144,8 @@ def run(args) -> int:
 
 def _run(args, resources: contextlib.ExitStack) -> int:
     start = time.perf_counter()
-    overrides = tuple(args.set) + ((f"devices={args.devices}",) if args.devices else ())
+    devices = () if args.devices is None else (f"devices={args.devices}",)
+    overrides = tuple(args.set) + devices
     config = load(args.config, overrides)
     resolved = to_mapping(config)
 

@@ -437,3 +437,26 @@ def test_a_run_directory_held_by_another_run_is_refused(fig6_run, run, tmp_path)
     status, _, stderr = run(config, out, "--quiet", "--force")
     assert status == 0, stderr
     assert (out / "summary.json").exists()
+
+
+@pytest.mark.parametrize("option", ["--out", "--devices"])
+def test_an_empty_option_is_refused_not_ignored(tmp_path, capsys, monkeypatch, option):
+    monkeypatch.chdir(tmp_path)  # where an ignored --out would make runs/
+    argv = ["run", str(_config(tmp_path)), option, ""]
+    if option != "--out":
+        argv += ["--out", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    stderr = capsys.readouterr().err
+    _refused(exit_.value.code, stderr, option, "must not be empty")
+    assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"]])
+def test_help_is_plain_text(capsys, argv):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    assert "``" not in text and ":func:" not in text
+    assert "exit status: 0 on success; 2 for a bad config" in " ".join(text.split())

@@ -26,6 +26,13 @@ def _band(ax, x, mean, se, **style):
     )
 
 
+def _legend(ax, trials: int) -> None:
+    # Say what the bands are: readers cannot tell s.e. from s.d. or a CI.
+    ax.legend(
+        fontsize=8, title=f"bands: ± 1 s.e. over {trials} trials", title_fontsize=8
+    )
+
+
 def _save(fig, path: Path) -> Path:
     fig.tight_layout()
     atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
@@ -76,7 +83,7 @@ def plot(summary: dict, out_dir: Path, trials: int) -> list[Path]:
                     marker="o",
                     label=f"M = {m}",
                 )
-            ax.legend(fontsize=8)
+            _legend(ax, trials)
             paths.append(_save(fig, out_dir / name))
     elif experiment == "fig5":
         fig, ax = _new(
@@ -86,7 +93,7 @@ def plot(summary: dict, out_dir: Path, trials: int) -> list[Path]:
         )
         for name, curve in summary["return"].items():
             _band(ax, summary["M"], curve, summary["return_se"][name], **STYLE[name])
-        ax.legend(fontsize=8)
+        _legend(ax, trials)
         paths.append(_save(fig, out_dir / "fig5.png"))
     else:
         blocks = (
@@ -107,7 +114,7 @@ def plot(summary: dict, out_dir: Path, trials: int) -> list[Path]:
             for scenario, curve in curves.items():
                 style = STYLE.get(scenario, dict(marker=".", label=scenario))
                 _band(ax, np.arange(1, len(curve) + 1), curve, ses[scenario], **style)
-            ax.legend(fontsize=8)
+            _legend(ax, trials)
             name = (
                 f"{experiment}.png"
                 if experiment == "fig9"

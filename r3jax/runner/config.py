@@ -33,7 +33,8 @@ class ConfigError(ValueError):
 
     def __init__(self, source: str, key: str | None, message: str):
         self.source, self.key = source, key
-        where = f"{source}: key '{key}'" if key else source
+        # repr: a key read from YAML may hold a newline, or not be a string.
+        where = f"{source}: key {key!r}" if key is not None else source
         super().__init__(f"{where}: {message}")
 
 
@@ -306,7 +307,7 @@ def from_mapping(raw: Any, source: str = "<config>") -> BaseConfig:
     experiment = raw.get("experiment")
     if experiment is None:
         raise ConfigError(source, "experiment", f"is required: one of {EXPERIMENTS}")
-    if experiment not in CONFIG_CLASSES:
+    if not isinstance(experiment, str) or experiment not in CONFIG_CLASSES:
         raise ConfigError(
             source,
             "experiment",
@@ -365,14 +366,21 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
             raise ConfigError(
                 source, key, f"--set value {text_value!r} is not valid YAML"
             ) from None
-        head, _, sub = key.partition(".")
-        cls = CONFIG_CLASSES.get(raw.get("experiment"), BaseConfig)
+        head, sep_sub, sub = key.partition(".")
+        experiment = raw.get("experiment")
+        # A tuple, not the dict: the value may be unhashable (a list).
+        cls = CONFIG_CLASSES[experiment] if experiment in EXPERIMENTS else BaseConfig
         if head not in {f.name for f in dataclasses.fields(cls)}:
             raise ConfigError(source, key, "--set names no key of this config")
-        if sub:
+        if sep_sub:
             if head != "task":
                 raise ConfigError(source, key, "--set: only 'task' has sub-keys")
-            raw["task"] = {**(raw.get("task") or {}), sub: value}
+            if not sub:
+                raise ConfigError(source, key, "--set: no parameter after 'task.'")
+            task = raw.get("task") or {}
+            if not isinstance(task, dict):
+                raise ConfigError(source, "task", f"must be a mapping, got {task!r}")
+            raw["task"] = {**task, sub: value}
         else:
             raw[head] = value
     return from_mapping(raw, source)

@@ -270,3 +270,29 @@ def test_integers_must_fit_what_jax_takes(tmp_path, override, key):
 
 def test_the_largest_seed_loads(tmp_path):
     assert load(_write(tmp_path, "experiment: fig6\n"), ("seed=4294967295",)).seed
+
+
+@pytest.mark.parametrize(
+    ("text", "override", "key"),
+    [
+        ("experiment: fig6\ntask: [1, 2]\n", "task.init_low=[0, 0]", "task"),
+        ("experiment: fig6\ntask: 3\n", "task.mass=1", "task"),
+        ("experiment: fig6\n", "task.=1", "task."),
+        ("experiment: [fig6]\n", "trials=3", "experiment"),  # unhashable
+        ("experiment: {a: 1}\n", "task.mass=1", "experiment"),
+    ],
+)
+def test_overrides_meet_malformed_values_with_a_config_error(
+    tmp_path, text, override, key
+):
+    with pytest.raises(ConfigError) as error:
+        load(_write(tmp_path, text), (override,))
+    assert error.value.key == key
+
+
+def test_an_odd_key_is_quoted_so_the_message_stays_on_one_line(tmp_path):
+    with pytest.raises(ConfigError) as error:
+        load(_write(tmp_path, 'experiment: fig6\n"two\\nlines": 1\n'))
+    assert error.value.key == "two\nlines" and "\n" not in str(error.value)
+    with pytest.raises(ConfigError, match="key 7: unknown key"):
+        load(_write(tmp_path, "experiment: fig6\n7: 1\n"))

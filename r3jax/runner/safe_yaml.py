@@ -68,6 +68,15 @@ class BoundedLoader(yaml.SafeLoader):
                 self._top_key,
             )
 
+    def fetch_flow_collection_start(self, token_class):
+        # Checked in the scanner too: it looks up to 1024 characters ahead for
+        # a simple key, at a cost quadratic in the flow depth it passes.
+        super().fetch_flow_collection_start(token_class)
+        if self.flow_level > MAX_DEPTH:
+            raise YAMLRefused(
+                f"the YAML nests deeper than {MAX_DEPTH} levels", self._top_key
+            )
+
     def compose_node(self, parent, index):
         if self._depth == 1 and isinstance(index, yaml.ScalarNode):
             self._top_key = str(index.value)  # the value of a top-level key

@@ -15,6 +15,7 @@ Two kinds of experiment:
 
 import dataclasses
 import math
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -36,6 +37,17 @@ class ConfigError(ValueError):
         # repr: a key read from YAML may hold a newline, or not be a string.
         where = f"{source}: key {key!r}" if key is not None else source
         super().__init__(f"{where}: {message}")
+
+
+_SHOWN = reprlib.Repr()  # keyword arguments need Python 3.12
+_SHOWN.maxlist = _SHOWN.maxdict = 8
+_SHOWN.maxstring = _SHOWN.maxother = _SHOWN.maxlong = 60
+
+
+def shown(value: Any) -> str:
+    """``repr(value)``, abbreviated for error messages (a config's list of
+    10,000 items would otherwise make a line of 50 KB)."""
+    return _SHOWN.repr(value)
 
 
 TENTH_GRID = tuple(round(0.1 * i, 1) for i in range(11))
@@ -163,33 +175,33 @@ def _check_type(value: Any, hint: Any, path: str) -> Any:
             except TypeError:
                 pass
         names = " or ".join(_type_name(o) for o in typing.get_args(hint))
-        raise TypeError(f"must be {names}, got {value!r}")
+        raise TypeError(f"must be {names}, got {shown(value)}")
     if origin is tuple:
         item = typing.get_args(hint)[0]
         if isinstance(value, int | float) and not isinstance(value, bool):
             value = [value]
         if not isinstance(value, list | tuple):
-            raise TypeError(f"must be a list of {_type_name(item)}, got {value!r}")
+            raise TypeError(f"must be a list of {_type_name(item)}, got {shown(value)}")
         return tuple(_check_type(v, item, path) for v in value)
     if origin is dict:
         if not isinstance(value, dict):
-            raise TypeError(f"must be a mapping, got {value!r}")
+            raise TypeError(f"must be a mapping, got {shown(value)}")
         return dict(value)
     if hint is bool:
         if not isinstance(value, bool):
-            raise TypeError(f"must be true or false, got {value!r}")
+            raise TypeError(f"must be true or false, got {shown(value)}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise TypeError(f"must be an integer, got {value!r}")
+            raise TypeError(f"must be an integer, got {shown(value)}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise TypeError(f"must be a number, got {value!r}")
+            raise TypeError(f"must be a number, got {shown(value)}")
         return _finite_float(value)
     if hint is str:
         if not isinstance(value, str):
-            raise TypeError(f"must be a string, got {value!r}")
+            raise TypeError(f"must be a string, got {shown(value)}")
         return value
     raise TypeError(f"unsupported type {hint}")
 
@@ -209,7 +221,7 @@ def _finite_float(value: int | float) -> float:
     except OverflowError:  # an integer beyond float64
         number = math.inf
     if not math.isfinite(number) or abs(number) > FLOAT32_MAX:
-        raise TypeError(f"must be a finite number (float32), got {value!r}")
+        raise TypeError(f"must be a finite number (float32), got {shown(value)}")
     return number
 
 
@@ -379,7 +391,8 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
                 raise ConfigError(source, key, "--set: no parameter after 'task.'")
             task = raw.get("task") or {}
             if not isinstance(task, dict):
-                raise ConfigError(source, "task", f"must be a mapping, got {task!r}")
+                message = f"must be a mapping, got {shown(task)}"
+                raise ConfigError(source, "task", message)
             raw["task"] = {**task, sub: value}
         else:
             raw[head] = value

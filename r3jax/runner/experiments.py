@@ -51,6 +51,7 @@ from r3jax.runner.config import (
     IteratedConfig,
     OneStepConfig,
     scenario_nu,
+    shown,
     to_mapping,
 )
 from r3jax.runner.parallel import padded_trial_keys, place, to_host, trial_sharding
@@ -121,7 +122,7 @@ def _task_parameter(value: Any, default: jax.Array, source: str, key: str):
         return isinstance(x, int | float) and not isinstance(x, bool)
 
     shape = list(default.shape)
-    not_finite = f"must be finite numbers in {default.dtype}, got {value!r}"
+    not_finite = f"must be finite numbers in {default.dtype}, got {shown(value)}"
     try:
         if not numeric(value):
             raise ValueError
@@ -129,9 +130,9 @@ def _task_parameter(value: Any, default: jax.Array, source: str, key: str):
     except OverflowError:  # an integer beyond float64
         raise ConfigError(source, key, not_finite) from None
     except ValueError:  # not numbers, or a ragged list
-        raise ConfigError(source, key, f"must be numeric, got {value!r}") from None
+        raise ConfigError(source, key, f"must be numeric, got {shown(value)}") from None
     if list(exact.shape) != shape:
-        raise ConfigError(source, key, f"must have shape {shape}, got {value!r}")
+        raise ConfigError(source, key, f"must have shape {shape}, got {shown(value)}")
     with np.errstate(over="ignore"):
         array = exact.astype(default.dtype)
     if not (np.all(np.isfinite(exact)) and np.all(np.isfinite(array))):

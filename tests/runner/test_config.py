@@ -296,3 +296,11 @@ def test_an_odd_key_is_quoted_so_the_message_stays_on_one_line(tmp_path):
     assert error.value.key == "two\nlines" and "\n" not in str(error.value)
     with pytest.raises(ConfigError, match="key 7: unknown key"):
         load(_write(tmp_path, "experiment: fig6\n7: 1\n"))
+
+
+def test_a_huge_bad_value_is_abbreviated_in_the_message(tmp_path):
+    items = ", ".join(["lol"] * 5000)
+    path = _write(tmp_path, f"experiment: fig6\ntrials: [{items}]\n")
+    with pytest.raises(ConfigError, match="must be an integer") as error:
+        load(path)
+    assert len(str(error.value)) < 200 + len(str(path))

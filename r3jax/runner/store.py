@@ -7,6 +7,7 @@ Layout of ``runs/<name>/``::
     arrays.npz         all cells' arrays, keys "<cell>/<name>" (e.g. "M5/nu")
     summary.json       means, standard errors and timings; written last
     *.png              one figure per panel
+    .lock              flock-ed by the run that has the directory open
 
 Every file is written to a temporary name in the same directory and then
 renamed, so a crash or Ctrl-C leaves either the old file or the new one, never

@@ -21,15 +21,19 @@ keys inside one compiled program (:mod:`r3jax.runner.sweep`).
 """
 
 import dataclasses
+import math
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import yaml
 
 from r3jax.core.iwcv import NORMALIZERS
+from r3jax.runner import safe_yaml
 
 
 class ConfigError(ValueError):
@@ -37,8 +41,20 @@ class ConfigError(ValueError):
 
     def __init__(self, source: str, key: str | None, message: str):
         self.source, self.key, self.message = source, key, message
-        where = f"{source}: key '{key}'" if key else source
+        # repr: a key read from YAML may hold a newline, or not be a string.
+        where = f"{source}: key {key!r}" if key is not None else source
         super().__init__(f"{where}: {message}")
+
+
+_SHOWN = reprlib.Repr()  # keyword arguments need Python 3.12
+_SHOWN.maxlist = _SHOWN.maxdict = 8
+_SHOWN.maxstring = _SHOWN.maxother = _SHOWN.maxlong = 60
+
+
+def shown(value: Any) -> str:
+    """``repr(value)``, abbreviated for error messages (a config's list of
+    10,000 items would otherwise make a line of 50 KB)."""
+    return _SHOWN.repr(value)
 
 
 TENTH_GRID = tuple(round(0.1 * i, 1) for i in range(11))
@@ -58,13 +74,16 @@ class BaseConfig:
       task_params: overrides of the task's parameters, by field name (for the
         plate: ``init_low``/``init_high`` bound the initial state ``(x, xdot)``).
       seed: root of every random number of the run; the same config and seed
-        reproduce identical arrays.
+        reproduce identical arrays. In [0, 2**32): ``jax.random.key`` keeps
+        32 bits, so any other seed would repeat one of these.
       trials: independent repetitions (the paper uses 20, or 10 for Fig. 9).
-      episodes: the values of ``M`` to run; each is one compiled cell.
+      episodes: the values of ``M`` to run, each once; each is one compiled
+        cell.
       steps: ``N``, steps per episode.
       gamma: discount factor.
       folds: ``K`` of the K-fold IWCV; must divide every ``M``.
-      nu_grid: IWCV candidates for ``nu``, each in [0, 1].
+      nu_grid: IWCV candidates for ``nu``, each in [0, 1], in increasing
+        order without repeats.
       normalizer: IWCV normaliser ``stable`` (the paper's), ``ordinary`` or
         ``pooled``. ``stable`` degenerates with one validation episode per
         fold (``docs/design.md``, D2), so the shipped configs use ``pooled``.
@@ -77,9 +96,10 @@ class BaseConfig:
       sweep_mode: ``grid`` (every combination, the default) or ``zip``
         (the lists side by side; equal lengths).
       max_sweep_points: refuse sweeps of more points than this.
-      devices: shard the trial axis over this many devices; ``auto`` (the
-        default) uses every accelerator, or one CPU device per core (at
-        most one per trial) on a CPU-only machine (see :mod:`r3jax.runner.parallel`).
+      devices: shard the trial axis over this many devices, at most one per
+        trial; ``auto`` (the default) uses every accelerator, or one CPU
+        device per core (at most one per trial) on a CPU-only machine (see
+        :mod:`r3jax.runner.parallel`).
     """
 
     kind: str
@@ -184,35 +204,54 @@ def _check_type(value: Any, hint: Any, path: str) -> Any:
             except TypeError:
                 pass
         names = " or ".join(_type_name(o) for o in typing.get_args(hint))
-        raise TypeError(f"must be {names}, got {value!r}")
+        raise TypeError(f"must be {names}, got {shown(value)}")
     if origin is tuple:
         item = typing.get_args(hint)[0]
         if isinstance(value, int | float) and not isinstance(value, bool):
             value = [value]
         if not isinstance(value, list | tuple):
-            raise TypeError(f"must be a list of {_type_name(item)}, got {value!r}")
+            raise TypeError(f"must be a list of {_type_name(item)}, got {shown(value)}")
         return tuple(_check_type(v, item, path) for v in value)
     if origin is dict:
         if not isinstance(value, dict):
-            raise TypeError(f"must be a mapping, got {value!r}")
+            raise TypeError(f"must be a mapping, got {shown(value)}")
         return dict(value)
     if hint is bool:
         if not isinstance(value, bool):
-            raise TypeError(f"must be true or false, got {value!r}")
+            raise TypeError(f"must be true or false, got {shown(value)}")
         return value
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise TypeError(f"must be an integer, got {value!r}")
+            raise TypeError(f"must be an integer, got {shown(value)}")
         return value
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise TypeError(f"must be a number, got {value!r}")
-        return float(value)
+            raise TypeError(f"must be a number, got {shown(value)}")
+        return _finite_float(value)
     if hint is str:
         if not isinstance(value, str):
-            raise TypeError(f"must be a string, got {value!r}")
+            raise TypeError(f"must be a string, got {shown(value)}")
         return value
     raise TypeError(f"unsupported type {hint}")
+
+
+INT32_MAX = 2**31 - 1
+
+#: Every number a run computes with is float32 (JAX's default): a config float
+#: must be finite there too.
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+
+
+def _finite_float(value: int | float) -> float:
+    """``float(value)`` if it is finite and within float32's range, else
+    ``TypeError`` (``.nan``, ``.inf`` and ``1e40`` are not numbers a run can use)."""
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond float64
+        number = math.inf
+    if not math.isfinite(number) or abs(number) > FLOAT32_MAX:
+        raise TypeError(f"must be a finite number (float32), got {shown(value)}")
+    return number
 
 
 def _type_name(hint: Any) -> str:
@@ -223,6 +262,18 @@ def _validate(config: BaseConfig, source: str) -> None:
     def fail(key, message):
         raise ConfigError(source, key, message)
 
+    def positive(key):  # and still positive in float32, where runs compute
+        value = getattr(config, key)
+        if not np.float32(value) > 0:
+            fail(key, f"must be positive (and nonzero in float32), got {value}")
+
+    if not 0 <= config.seed < 2**32:
+        fail("seed", f"must lie in [0, 2**32), got {config.seed}")
+    for f in dataclasses.fields(config):  # counts index int32 arrays in a run
+        value = getattr(config, f.name)
+        items = value if isinstance(value, tuple) else (value,)
+        if f.name != "seed" and any(type(v) is int and v > INT32_MAX for v in items):
+            fail(f.name, f"must be at most {INT32_MAX}, got {value}")
     for key in ("trials", "steps", "eval_episodes") + (
         ("iterations",) if isinstance(config, IteratedConfig) else ()
     ):
@@ -237,6 +288,10 @@ def _validate(config: BaseConfig, source: str) -> None:
             fail("episodes", f"M = {m} is not divisible by K = {config.folds} folds")
     if not config.nu_grid or any(not 0.0 <= nu <= 1.0 for nu in config.nu_grid):
         fail("nu_grid", f"every nu must lie in [0, 1], got {list(config.nu_grid)}")
+    if list(config.nu_grid) != sorted(set(config.nu_grid)):
+        fail("nu_grid", f"must increase, without repeats, got {list(config.nu_grid)}")
+    if len(set(config.episodes)) != len(config.episodes):
+        fail("episodes", f"values repeat: {list(config.episodes)}")
     if config.normalizer not in NORMALIZERS:
         fail(
             "normalizer",
@@ -244,15 +299,19 @@ def _validate(config: BaseConfig, source: str) -> None:
         )
     if not 0.0 < config.gamma <= 1.0:
         fail("gamma", f"must lie in (0, 1], got {config.gamma}")
-    if config.sigma_floor <= 0:
-        fail("sigma_floor", f"must be positive, got {config.sigma_floor}")
+    positive("sigma_floor")
     if isinstance(config.devices, str) and config.devices != "auto":
         fail("devices", f"must be 'auto' or a positive integer, got {config.devices!r}")
     if isinstance(config.devices, int) and config.devices < 1:
         fail("devices", f"must be 'auto' or a positive integer, got {config.devices}")
+    if isinstance(config.devices, int) and config.devices > config.trials:
+        fail(
+            "devices",
+            f"{config.devices} devices for {config.trials} trials: at most one "
+            "device per trial (the others would only compute padding)",
+        )
     if isinstance(config, OneStepConfig):
-        if config.target_sigma <= 0:
-            fail("target_sigma", f"must be positive, got {config.target_sigma}")
+        positive("target_sigma")
         if config.perturbation < 0:
             fail("perturbation", f"must be non-negative, got {config.perturbation}")
     if not config.experiment or "/" in config.experiment:
@@ -287,8 +346,7 @@ def _validate(config: BaseConfig, source: str) -> None:
                 "init_k",
                 f"must be [low, high] with low <= high, got {list(config.init_k)}",
             )
-        if config.init_sigma <= 0:
-            fail("init_sigma", f"must be positive, got {config.init_sigma}")
+        positive("init_sigma")
         if not 0.0 <= config.nu <= 1.0:
             fail("nu", f"must lie in [0, 1], got {config.nu}")
         if config.chunk < 0:
@@ -343,12 +401,16 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
     """
     source = str(path)
     try:
-        text = Path(path).read_text()
+        text = safe_yaml.read_text(path)
     except OSError as error:
         message = f"cannot read the file ({error.strerror})"
         raise ConfigError(source, None, message) from None
+    except safe_yaml.TextFileError as error:
+        raise ConfigError(source, None, str(error)) from None
     try:
-        raw = yaml.safe_load(text)
+        raw = safe_yaml.load(text)
+    except safe_yaml.YAMLRefused as error:
+        raise ConfigError(source, error.key, error.message) from None
     except yaml.YAMLError as error:
         mark = getattr(error, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
@@ -361,23 +423,30 @@ def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
         if not sep or not key:
             raise ConfigError(source, None, f"--set {item!r}: expected key=value")
         try:
-            value = yaml.safe_load(text_value)
+            value = safe_yaml.load(text_value)
+        except safe_yaml.YAMLRefused as error:
+            raise ConfigError(source, key, f"--set value: {error.message}") from None
         except yaml.YAMLError:
             raise ConfigError(
                 source, key, f"--set value {text_value!r} is not valid YAML"
             ) from None
-        head, _, sub = key.partition(".")
-        cls = CONFIG_CLASSES.get(raw.get("kind"), BaseConfig)
+        head, sep_sub, sub = key.partition(".")
+        kind = raw.get("kind")
+        # A tuple, not the dict: the value may be unhashable (a list).
+        cls = CONFIG_CLASSES[kind] if kind in KINDS else BaseConfig
         if head not in {f.name for f in dataclasses.fields(cls)}:
             raise ConfigError(source, key, "--set names no key of this config")
-        if sub:
+        if sep_sub:
             if head not in ("task_params", "sweep"):
                 raise ConfigError(
                     source, key, "--set: only task_params and sweep have sub-keys"
                 )
+            if not sub:
+                raise ConfigError(source, key, f"--set: no key after '{head}.'")
             mapping = raw.get(head) or {}
             if not isinstance(mapping, dict):
-                raise ConfigError(source, head, "must be a mapping")
+                message = f"must be a mapping, got {shown(mapping)}"
+                raise ConfigError(source, head, message)
             raw[head] = {**mapping, sub: value}
         else:
             raw[head] = value

@@ -21,7 +21,7 @@ import numpy as np
 
 from r3jax import tasks
 from r3jax.runner import programs
-from r3jax.runner.config import BaseConfig, ConfigError, to_mapping
+from r3jax.runner.config import BaseConfig, ConfigError, shown, to_mapping
 from r3jax.runner.parallel import padded_trial_keys, place
 
 Report = Callable[[str], None]
@@ -43,8 +43,8 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
 
     Raises:
       ConfigError: for a task that cannot be made (key ``task``), and for an
-        override that names no parameter or has the wrong shape (key
-        ``task_params.<name>``).
+        override that names no parameter, has the wrong shape or is not
+        finite in the parameter's dtype (key ``task_params.<name>``).
     """
     try:
         task = tasks.make(config.task)
@@ -68,16 +68,37 @@ def task_params(task, overrides: dict, source: str = "<config>", prefix="task_pa
             known = ", ".join(fields)
             raise ConfigError(source, key, f"unknown task parameter (known: {known})")
         default = jnp.asarray(getattr(params, name))
-        try:
-            array = jnp.asarray(value, default.dtype)
-        except (TypeError, ValueError):
-            raise ConfigError(source, key, f"must be numeric, got {value!r}") from None
-        if array.shape != default.shape:
-            raise ConfigError(
-                source, key, f"must have shape {list(default.shape)}, got {value!r}"
-            )
-        updates[name] = array
+        updates[name] = _task_parameter(value, default, source, key)
     return params._replace(**updates) if updates else params
+
+
+def _task_parameter(value: Any, default: jax.Array, source: str, key: str):
+    """``value`` as an array of the default's shape and dtype, or ConfigError:
+    it must hold only numbers, finite as given and in that dtype (``1e40`` is
+    ``inf`` in float32)."""
+
+    def numeric(x):
+        if isinstance(x, list | tuple):
+            return all(numeric(item) for item in x)
+        return isinstance(x, int | float) and not isinstance(x, bool)
+
+    shape = list(default.shape)
+    not_finite = f"must be finite numbers in {default.dtype}, got {shown(value)}"
+    try:
+        if not numeric(value):
+            raise ValueError
+        exact = np.asarray(value, np.float64)
+    except OverflowError:  # an integer beyond float64
+        raise ConfigError(source, key, not_finite) from None
+    except ValueError:  # not numbers, or a ragged list
+        raise ConfigError(source, key, f"must be numeric, got {shown(value)}") from None
+    if list(exact.shape) != shape:
+        raise ConfigError(source, key, f"must have shape {shape}, got {shown(value)}")
+    with np.errstate(over="ignore"):
+        array = exact.astype(default.dtype)
+    if not (np.all(np.isfinite(exact)) and np.all(np.isfinite(array))):
+        raise ConfigError(source, key, not_finite)
+    return jnp.asarray(array)
 
 
 def stack(trees: list) -> Any:

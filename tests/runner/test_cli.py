@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,8 @@ import pytest
 
 from r3jax._xla import _accelerator_plugin_installed
 from r3jax.runner import cli, experiments
+from tests.runner.test_config import _laughs
+from tests.runner.test_store import HOLDER
 
 REPO = Path(__file__).parents[2]
 TINY = """\
@@ -236,6 +239,40 @@ BAD_INPUTS = {
         (),
         "'task_params.init_high'",
     ),
+    "nested aliases": (
+        f"kind: iterated\ntask_params: {{init_low: {_laughs()}}}\n",
+        (),
+        "'task_params': the YAML expands",
+    ),
+    "nested aliases in --set": (
+        "kind: iterated\n",
+        ("--set", f"task_params.init_low={_laughs()}"),
+        "'task_params.init_low'",
+    ),
+    "binary file": (b"kind: iterated\n\x00\xff\x81", (), "not UTF-8"),
+    "NaN": ("kind: iterated\n", ("--set", "init_sigma=.nan"), "'init_sigma'"),
+    "task NaN": (
+        "kind: iterated\n",
+        ("--set", "task_params.init_low=[.nan, 0]"),
+        "'task_params.init_low': must be finite",
+    ),
+    "task inf in float32": (
+        "kind: iterated\n",
+        ("--set", "task_params.init_low=[-1e40, 0]"),
+        "'task_params.init_low': must be finite numbers in float32",
+    ),
+    "seed 2**70": ("kind: iterated\nseed: 1180591620717411303424\n", (), "'seed'"),
+    "target_k too long": (
+        "kind: one_step\ntarget_k: [0.5, 0.5, 0.5]\n",
+        (),
+        "'target_k': must hold 2 gains",
+    ),
+    "target_k empty": ("kind: one_step\ntarget_k: []\n", (), "'target_k'"),
+    "task not a number": (
+        "kind: iterated\ntask_params: {init_low: [true, 0]}\n",
+        (),
+        "'task_params.init_low': must be numeric",
+    ),
 }
 
 
@@ -250,7 +287,10 @@ class TwoPlates:
 def test_bad_input_exits_2_with_one_line_and_no_run_directory(run, tmp_path, case):
     text, extra, needle = BAD_INPUTS[case]
     config = tmp_path / "bad.yaml"
-    config.write_text(text)
+    if isinstance(text, bytes):
+        config.write_bytes(text)
+    else:
+        config.write_text(text)
     status, stdout, stderr = run(config, tmp_path / "out", *extra)
     assert status == 2
     assert stderr.count("\n") == 1 and needle in stderr and str(config) in stderr
@@ -352,3 +392,156 @@ def test_the_command_applies_the_cpu_settings_itself(tmp_path):
     if not _accelerator_plugin_installed():
         assert "--xla_backend_optimization_level=2" in flags.split()
     assert log_level == "3"
+
+
+def _refused(status, stderr, *needles):
+    """The bad-input contract: status 2, one line, no traceback."""
+    assert status == 2, stderr
+    assert stderr.count("\n") == 1 and "Traceback" not in stderr, stderr
+    for needle in needles:
+        assert needle in stderr, stderr
+
+
+@pytest.mark.parametrize("where", ["a file", "under a file"])
+def test_out_that_cannot_be_a_directory_is_refused(run, tmp_path, where):
+    config = _config(tmp_path)
+    blocker = tmp_path / "blocker"
+    blocker.write_text("not a directory")
+    out = blocker if where == "a file" else blocker / "deeper" / "run"
+    status, _, stderr = run(config, out)
+    _refused(status, stderr, f"--out {out}", "is a file, not a directory")
+    assert blocker.read_text() == "not a directory"
+
+
+def test_unwritable_out_is_refused(run, tmp_path, monkeypatch):
+    config, parent = _config(tmp_path), tmp_path / "locked"
+    parent.mkdir(mode=0o500)
+    if os.geteuid() == 0:  # root may write anyway: answer as for anyone else
+        access = os.access
+        monkeypatch.setattr(
+            os, "access", lambda p, mode: Path(p) != parent and access(p, mode)
+        )
+    try:
+        status, _, stderr = run(config, parent / "run")
+        _refused(status, stderr, "not writable")
+        assert not (parent / "run").exists()
+    finally:
+        parent.chmod(0o700)
+
+
+def test_a_run_directory_that_cannot_be_created_is_one_line(run, tmp_path, monkeypatch):
+    # What check_run_path cannot foresee (a read-only file system, a race):
+    # the OSError from creating the directory is still the one-line refusal.
+    import pathlib
+
+    out, mkdir = tmp_path / "run", pathlib.Path.mkdir
+
+    def refuse(self, *args, **kwargs):
+        if self == out:
+            raise PermissionError(13, "Permission denied")
+        return mkdir(self, *args, **kwargs)
+
+    monkeypatch.setattr(pathlib.Path, "mkdir", refuse)
+    status, _, stderr = run(_config(tmp_path), out)
+    _refused(status, stderr, "cannot use the run directory", "Permission denied")
+
+
+def test_a_cache_dir_under_a_file_is_refused(tmp_path, capsys):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("")
+    cache = blocker / "cache"
+    status = cli.main(
+        ["run", str(_config(tmp_path)), "--out", str(tmp_path / "run")]
+        + ["--cache-dir", str(cache)]
+    )
+    _refused(status, capsys.readouterr().err, f"--cache-dir {cache}")
+    assert not (tmp_path / "run").exists()
+
+
+def _wrong_shapes(cell):
+    with np.load(cell) as stored:
+        payload = {key: stored[key] for key in stored.files}
+    payload["expected_return"] = payload["expected_return"][:, :1]  # one trial
+    np.savez(cell, **payload)  # the old digest, if any, no longer matches
+
+
+def _without_digest(cell):
+    with np.load(cell) as stored:
+        payload = {key: stored[key] for key in stored.files if key != "_digest"}
+    np.savez(cell, **payload)
+
+
+CORRUPT_CELLS = {
+    "empty": lambda cell: cell.write_bytes(b""),
+    "truncated": lambda cell: cell.write_bytes(cell.read_bytes()[:500]),
+    "not npz": lambda cell: cell.write_bytes(b"garbage" * 100),
+    "wrong shapes": _wrong_shapes,
+    "no digest": _without_digest,
+}
+
+
+@pytest.mark.parametrize("case", sorted(CORRUPT_CELLS))
+def test_a_corrupt_cell_is_refused_not_merged(fig6_run, run, tmp_path, case):
+    config, finished = fig6_run
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    (out / "summary.json").unlink()
+    cell = out / "cells" / "M5.npz"
+    CORRUPT_CELLS[case](cell)
+    status, _, stderr = run(config, out, "--quiet")
+    _refused(status, stderr, str(cell), "corrupt", "--force")
+    assert not (out / "summary.json").exists()
+
+
+def test_an_unreadable_config_in_the_run_directory_is_one_line(fig6_run, run, tmp_path):
+    config, finished = fig6_run
+    out = tmp_path / "run"
+    shutil.copytree(finished, out)
+    (out / "config.yaml").write_bytes(b"\xff\xfe binary")
+    status, _, stderr = run(config, out, "--quiet")
+    _refused(status, stderr, str(out / "config.yaml"), "--force")
+
+
+def test_a_run_directory_held_by_another_run_is_refused(fig6_run, run, tmp_path):
+    config, _ = fig6_run
+    out = tmp_path / "run"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", HOLDER, str(out)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+    try:
+        assert holder.stdout.readline() == "held\n"
+        status, _, stderr = run(config, out, "--quiet")
+        _refused(status, stderr, "another run", f"pid {holder.pid}", str(out))
+        assert not (out / "cells").exists()
+    finally:
+        holder.kill()  # SIGKILL: the lock goes with the process
+        holder.wait()
+    status, _, stderr = run(config, out, "--quiet", "--force")
+    assert status == 0, stderr
+    assert (out / "summary.json").exists()
+
+
+@pytest.mark.parametrize("option", ["--out", "--devices"])
+def test_an_empty_option_is_refused_not_ignored(tmp_path, capsys, monkeypatch, option):
+    monkeypatch.chdir(tmp_path)  # where an ignored --out would make runs/
+    argv = ["run", str(_config(tmp_path)), option, ""]
+    if option != "--out":
+        argv += ["--out", str(tmp_path / "run")]
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    stderr = capsys.readouterr().err
+    _refused(exit_.value.code, stderr, option, "must not be empty")
+    assert not (tmp_path / "run").exists() and not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["run", "--help"]])
+def test_help_is_plain_text(capsys, argv):
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == 0
+    text = capsys.readouterr().out
+    assert "``" not in text and ":func:" not in text
+    assert "exit status: 0 on success; 2 for a bad config" in " ".join(text.split())

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import pytest
 
+from r3jax.runner import safe_yaml
 from r3jax.runner.config import ConfigError, IteratedConfig, load, to_mapping
 
 CONFIGS = sorted((Path(__file__).parents[2] / "configs").glob("*.yaml"))
@@ -68,6 +69,22 @@ BAD = {
         "kind: one_step\niterations: 3\n",
         "iterations",
         "unknown key",
+    ),
+    "nu grid unsorted": (
+        "kind: iterated\nnu_grid: [0.0, 1.0, 0.5]\n",
+        "nu_grid",
+        "must increase",
+    ),
+    "nu grid repeats": (
+        "kind: one_step\nnu_grid: [0.0, 0.5, 0.5]\n",
+        "nu_grid",
+        "without repeats",
+    ),
+    "M repeats": ("kind: one_step\nepisodes: [5, 5]\n", "episodes", "repeat"),
+    "devices beyond trials": (
+        "kind: iterated\ntrials: 3\ndevices: 1000\n",
+        "devices",
+        "at most one device per trial",
     ),
     "unknown normaliser": (
         "kind: iterated\nnormalizer: median\n",
@@ -135,3 +152,179 @@ def test_bad_set(tmp_path, override, message):
     path = _write(tmp_path, "kind: iterated\n")
     with pytest.raises(ConfigError, match=message):
         load(path, (override,))
+
+
+def _laughs(levels: int = 9, width: int = 10) -> str:
+    """A flow list of anchors ``l0 .. l{levels}``, each a list of ``width``
+    uses of the previous one: it expands to more than ``width ** levels``
+    scalars, in about ``60 * levels`` bytes."""
+    items = ["&l0 [" + ", ".join(["lol"] * width) + "]"]
+    for level in range(1, levels + 1):
+        uses = ", ".join([f"*l{level - 1}"] * width)
+        items.append(f"&l{level} [{uses}]")
+    return "[" + ", ".join(items) + "]"
+
+
+@pytest.mark.parametrize(
+    ("body", "key"),
+    [
+        ("task_params: {init_low: BOMB}\n", "task_params"),  # under a mapping
+        ("task_params: {a: BOMB}\n", "task_params"),
+        ("episodes: BOMB\n", "episodes"),  # a list value
+        ("nu_grid: [0.0, BOMB]\n", "nu_grid"),
+    ],
+)
+def test_nested_aliases_are_refused_before_they_expand(tmp_path, body, key):
+    # About 1 KB that expands to 10^9 scalars once anything walks it.
+    text = "kind: iterated\n" + body.replace("BOMB", _laughs())
+    assert len(text) < 1200
+    with pytest.raises(ConfigError, match="expands to more than") as error:
+        load(_write(tmp_path, text))
+    assert error.value.key == key
+
+
+def test_nested_aliases_in_a_set_value_are_refused(tmp_path):
+    path = _write(tmp_path, "kind: iterated\n")
+    with pytest.raises(ConfigError, match="expands to more than") as error:
+        load(path, (f"task_params.init_low={_laughs()}",))
+    assert error.value.key == "task_params.init_low"
+
+
+def test_a_recursive_alias_is_refused(tmp_path):
+    path = _write(tmp_path, "kind: iterated\ntask_params: &a {init_low: *a}\n")
+    with pytest.raises(ConfigError, match="recursive") as error:
+        load(path)
+    assert error.value.key == "task_params"
+
+
+def test_deep_nesting_is_refused(tmp_path):
+    path = _write(tmp_path, "kind: iterated\ntask_params: " + "[" * 5000 + "]" * 5000)
+    with pytest.raises(ConfigError, match="nests deeper") as error:
+        load(path)
+    assert error.value.key == "task_params"
+
+
+def test_a_file_over_the_size_limit_is_refused_before_parsing(tmp_path):
+    path = _write(tmp_path, "kind: iterated\n" + "# padding\n" * 110_000)
+    with pytest.raises(ConfigError, match="larger than"):
+        load(path)
+
+
+def test_a_binary_file_is_refused(tmp_path):
+    path = tmp_path / "binary.yaml"
+    path.write_bytes(b"kind: iterated\n\xff\xfe\x00\x81garbage")
+    with pytest.raises(ConfigError, match="not UTF-8") as error:
+        load(path)
+    assert str(path) in str(error.value)
+
+
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("kind: iterated\nseed: 2001-13-45\n", "seed"),  # resolves as a date
+        ("kind: iterated\nseed: " + "9" * 5000 + "\n", "seed"),  # int(str) limit
+        ("kind: iterated\ntrials: !!int abc\n", "trials"),
+    ],
+)
+def test_values_yaml_cannot_construct_are_config_errors(tmp_path, text, key):
+    with pytest.raises(ConfigError, match="cannot be read") as error:
+        load(_write(tmp_path, text))
+    assert error.value.key == key
+
+
+def test_exponent_numbers_without_a_dot_are_numbers(tmp_path):
+    # YAML 1.1 reads 1e-3 as a string; a config means the number.
+    path = _write(tmp_path, "kind: iterated\nsigma_floor: 1e-3\ngamma: 9.5E-1\n")
+    config = load(path, ("task_params.init_high=[1e0, -0e5]",))
+    assert config.sigma_floor == 0.001 and config.gamma == 0.95
+    assert config.task_params == {"init_high": [1.0, -0.0]}
+    assert safe_yaml.load("[1e3x, 1e3, 1_0e1, .5e1]") == ["1e3x", 1000.0, 100.0, 5.0]
+
+
+@pytest.mark.parametrize(
+    ("experiment", "override", "key", "message"),
+    [
+        ("fig6", "init_sigma=.nan", "init_sigma", "finite"),
+        ("fig6", "init_sigma=.inf", "init_sigma", "finite"),
+        ("fig6", "sigma_floor=.nan", "sigma_floor", "finite"),
+        ("fig6", "init_k=[0.0, .nan]", "init_k", "finite"),
+        ("fig6", "gamma=-.inf", "gamma", "finite"),
+        ("fig4", "target_sigma=.nan", "target_sigma", "finite"),
+        ("fig4", "perturbation=.nan", "perturbation", "finite"),
+        ("fig4", "target_k=[1e40, 0.0]", "target_k", "finite"),  # inf in float32
+        pytest.param(
+            "fig4", "perturbation=1" + "0" * 400, "perturbation", "finite", id="10**400"
+        ),
+        ("fig6", "sigma_floor=1e-50", "sigma_floor", "positive"),  # 0 in float32
+        ("fig4", "target_sigma=1e-46", "target_sigma", "positive"),
+    ],
+)
+def test_numbers_must_be_finite_and_in_their_domain(
+    tmp_path, experiment, override, key, message
+):
+    kind = "iterated" if experiment == "fig6" else "one_step"
+    path = _write(tmp_path, f"kind: {kind}\n")
+    with pytest.raises(ConfigError, match=message) as error:
+        load(path, (override,))
+    assert error.value.key == key
+
+
+@pytest.mark.parametrize(
+    ("override", "key"),
+    [
+        ("seed=1180591620717411303424", "seed"),  # 2**70: OverflowError in JAX
+        ("seed=4294967296", "seed"),  # 2**32: JAX would run seed 0 again
+        ("seed=-1", "seed"),  # JAX would run seed 2**32 - 1
+        ("trials=2147483648", "trials"),
+        ("episodes=[5, 4294967300]", "episodes"),
+        ("devices=9223372036854775808", "devices"),
+    ],
+)
+def test_integers_must_fit_what_jax_takes(tmp_path, override, key):
+    path = _write(tmp_path, "kind: iterated\n")
+    with pytest.raises(ConfigError) as error:
+        load(path, (override,))
+    assert error.value.key == key
+
+
+def test_the_largest_seed_loads(tmp_path):
+    assert load(_write(tmp_path, "kind: iterated\n"), ("seed=4294967295",)).seed
+
+
+@pytest.mark.parametrize(
+    ("text", "override", "key"),
+    [
+        (
+            "kind: iterated\ntask_params: [1, 2]\n",
+            "task_params.init_low=[0, 0]",
+            "task_params",
+        ),
+        ("kind: iterated\ntask_params: 3\n", "task_params.mass=1", "task_params"),
+        ("kind: iterated\n", "task_params.=1", "task_params."),
+        ("kind: [iterated]\n", "trials=3", "kind"),  # unhashable
+        ("kind: {a: 1}\n", "task_params.mass=1", "kind"),
+        ("kind: iterated\nexperiment: [fig6]\n", "trials=3", "experiment"),
+    ],
+)
+def test_overrides_meet_malformed_values_with_a_config_error(
+    tmp_path, text, override, key
+):
+    with pytest.raises(ConfigError) as error:
+        load(_write(tmp_path, text), (override,))
+    assert error.value.key == key
+
+
+def test_an_odd_key_is_quoted_so_the_message_stays_on_one_line(tmp_path):
+    with pytest.raises(ConfigError) as error:
+        load(_write(tmp_path, 'kind: iterated\n"two\\nlines": 1\n'))
+    assert error.value.key == "two\nlines" and "\n" not in str(error.value)
+    with pytest.raises(ConfigError, match="key 7: unknown key"):
+        load(_write(tmp_path, "kind: iterated\n7: 1\n"))
+
+
+def test_a_huge_bad_value_is_abbreviated_in_the_message(tmp_path):
+    items = ", ".join(["lol"] * 5000)
+    path = _write(tmp_path, f"kind: iterated\ntrials: [{items}]\n")
+    with pytest.raises(ConfigError, match="must be an integer") as error:
+        load(path)
+    assert len(str(error.value)) < 200 + len(str(path))

@@ -91,6 +91,12 @@ def _parser() -> argparse.ArgumentParser:
         "r3jax creates N CPU devices, whatever the number of cores",
     )
     run.add_argument("--quiet", action="store_true", help="print only the final table")
+    run.add_argument(
+        "--max-memory",
+        metavar="SIZE",
+        help="refuse a cell whose estimated memory exceeds half of SIZE "
+        "(e.g. 8G; default: the memory available now)",
+    )
     group = run.add_argument_group(
         "multi-host", "call jax.distributed.initialize (see README, Scaling out)"
     )
@@ -171,6 +177,7 @@ def _run(args, resources: contextlib.ExitStack) -> int:
     task, _ = experiments.make_task(config, args.config)
     kind_of(config).check(config, task, args.config)
     points = experiments.make_points(config, task, args.config)
+    check_memory(config, task, len(points), args.config, args.max_memory)
     try:
         mesh = parallel.trial_mesh(config.devices)
     except ValueError as error:
@@ -245,6 +252,41 @@ def _run(args, resources: contextlib.ExitStack) -> int:
     )
     print(summary.table(result))
     return 0
+
+
+def check_memory(config, task, num_points: int, source: str, limit: str | None):
+    """Refuse, before compiling, a cell too big for the memory (ConfigError).
+
+    The estimate (:mod:`r3jax.runner.memory`) is compared with
+    :data:`~r3jax.runner.memory.HEADROOM` of ``--max-memory``, or of the
+    memory available now; the message names the key that contributes most.
+    """
+    from r3jax.runner import memory
+
+    if limit is not None:
+        try:
+            total = memory.parse_size(limit)
+        except ValueError as error:
+            raise ConfigError(source, "--max-memory", str(error)) from None
+        where = f"--max-memory {limit}"
+    else:
+        total = memory.available_bytes()
+        where = "the memory available"
+        if total is None:
+            return
+    for m in config.episodes:
+        parts = memory.cell_bytes(config, task, num_points, m)
+        need = sum(parts.values())
+        if need > memory.HEADROOM * total:
+            key = max(parts, key=parts.get)
+            raise ConfigError(
+                source,
+                key,
+                f"a cell of M = {m} would hold about {memory.human(need)} "
+                f"({memory.human(parts[key])} through {key}), more than "
+                f"{memory.HEADROOM:.0%} of {where} ({memory.human(total)}): "
+                f"reduce {key}, trials or the sweep, or raise --max-memory",
+            )
 
 
 def for_each_cell(run_one, pending: list[int], workers: int) -> None:

@@ -268,6 +268,36 @@ BAD_INPUTS = {
         "'target_k': must hold 2 gains",
     ),
     "target_k empty": ("kind: one_step\ntarget_k: []\n", (), "'target_k'"),
+    "eval_episodes too big for memory": (
+        "kind: iterated\n",
+        ("--set", "eval_episodes=10000000"),
+        "'eval_episodes': a cell of M = 5 would hold about",
+    ),
+    "steps too big for memory": (
+        "kind: iterated\n",
+        ("--set", "steps=1000000000"),
+        "'eval_episodes'",  # 300 evaluation episodes of 10^9 steps dominate
+    ),
+    "iterations too big for memory": (
+        "kind: iterated\n",
+        ("--set", "iterations=10000000"),
+        "'iterations'",
+    ),
+    "trials too big for memory": (
+        "kind: one_step\n",
+        ("--set", "trials=1000000000"),
+        "reduce eval_episodes, trials or the sweep",
+    ),
+    "a cell over --max-memory": (
+        "kind: iterated\n",
+        ("--max-memory", "1M"),
+        "more than 50% of --max-memory 1M",
+    ),
+    "a malformed --max-memory": (
+        "kind: iterated\n",
+        ("--max-memory", "lots"),
+        "'--max-memory': expected a size",
+    ),
     "task not a number": (
         "kind: iterated\ntask_params: {init_low: [true, 0]}\n",
         (),

@@ -180,9 +180,7 @@ def _aiw_fit(phi, actions, returns, log_w, nu, mask, sigma_floor, step_mask):
     # Non-finite input gives NaN, never a finite fit that looks valid; the
     # steps after termination are never read, so they may hold anything.
     usable = jnp.isfinite(nu) & jnp.isfinite(sigma_floor)
-    used = True if step_mask is None else step_mask
-    usable &= jnp.all(jnp.isfinite(phi) | ~jnp.asarray(used)[..., None])
-    usable &= jnp.all(jnp.isfinite(actions) | ~jnp.asarray(used))
+    usable &= checks.steps_usable(phi, actions, step_mask)
     for x in (returns, log_w):
         usable &= jnp.all(jnp.isfinite(x))
     return jnp.where(usable, k, jnp.nan), jnp.where(usable, sigma, jnp.nan)
@@ -232,21 +230,11 @@ def aiw_fit(
         concrete (not traced), for non-finite entries, ``nu`` outside [0, 1]
         or a ``sigma_floor`` that is not positive.
     """
-    num_episodes, num_steps, _ = checks.shape("phi", phi, (None, None, None))
-    checks.shape("actions", actions, (num_episodes, num_steps))
+    num_episodes, _ = checks.episodes(phi, actions, mask, step_mask)
     for name, x in (("returns", returns), ("log_w", log_w)):
         checks.shape(name, x, (num_episodes,))
-    checks.shape("nu", nu, ())
-    if mask is not None:
-        checks.shape("mask", mask, (num_episodes,))
-        checks.booleans("mask", mask)
-    if step_mask is not None:
-        checks.shape("step_mask", step_mask, (num_episodes, num_steps))
-        checks.booleans("step_mask", step_mask)
-    checks.finite("phi", phi, where=None if step_mask is None else step_mask[..., None])
-    checks.finite("actions", actions, where=step_mask)
-    for name, x in (("returns", returns), ("log_w", log_w)):
         checks.finite(name, x)
+    checks.shape("nu", nu, ())
     checks.in_unit_interval("nu", nu)
     checks.finite("sigma_floor", sigma_floor)
     if checks.is_concrete(sigma_floor) and not np.all(np.asarray(sigma_floor) > 0):

@@ -9,6 +9,7 @@ value part for a traced argument.
 """
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 
@@ -77,3 +78,30 @@ def fold_ids(name: str, ids, num_folds: int, mask=None) -> None:
                 f"{name} must lie in [0, K) = [0, {num_folds}), got "
                 f"{sorted(set(values[outside].tolist()))}"
             )
+
+
+def episodes(phi, actions, mask=None, step_mask=None) -> tuple[int, int]:
+    """The per-step arguments every estimator takes: ``phi [E, N, b]``,
+    ``actions [E, N]``, an optional episode ``mask [E]`` and ``step_mask [E,
+    N]``; shapes and dtypes always, and finiteness of the steps left on when
+    concrete (the steps after termination are never read). Returns ``(E, N)``.
+    """
+    num_episodes, num_steps, _ = shape("phi", phi, (None, None, None))
+    shape("actions", actions, (num_episodes, num_steps))
+    if mask is not None:
+        shape("mask", mask, (num_episodes,))
+        booleans("mask", mask)
+    if step_mask is not None:
+        shape("step_mask", step_mask, (num_episodes, num_steps))
+        booleans("step_mask", step_mask)
+    finite("phi", phi, where=None if step_mask is None else step_mask[..., None])
+    finite("actions", actions, where=step_mask)
+    return num_episodes, num_steps
+
+
+def steps_usable(phi, actions, step_mask):
+    """Traced: whether every step left on has finite ``phi`` and ``actions``."""
+    alive = jnp.ones(jnp.shape(actions), bool) if step_mask is None else step_mask
+    return jnp.all(jnp.isfinite(phi) | ~alive[..., None]) & jnp.all(
+        jnp.isfinite(actions) | ~alive
+    )

@@ -273,20 +273,11 @@ def iwcv_scores(
         "log_p_behaviour": log_p_behaviour,
         "log_w_current": log_w_current,
     }
-    num_episodes, num_steps, _ = checks.shape("phi", phi, (None, None, None))
-    checks.shape("actions", actions, (num_episodes, num_steps))
+    num_episodes, _ = checks.episodes(phi, actions, mask, step_mask)
     for name, x in {**per_episode, "fold_ids": fold_ids}.items():
         checks.shape(name, x, (num_episodes,))
     checks.shape("nu_grid", nu_grid, (None,))
-    if mask is not None:
-        checks.shape("mask", mask, (num_episodes,))
-        checks.booleans("mask", mask)
-    if step_mask is not None:
-        checks.shape("step_mask", step_mask, (num_episodes, num_steps))
-        checks.booleans("step_mask", step_mask)
     checks.fold_ids("fold_ids", fold_ids, num_folds, mask)
-    checks.finite("phi", phi, where=None if step_mask is None else step_mask[..., None])
-    checks.finite("actions", actions, where=step_mask)
     for name, x in per_episode.items():
         checks.finite(name, x)
     checks.in_unit_interval("nu_grid", nu_grid)
@@ -323,10 +314,7 @@ def _usable(per_step, per_episode, fold_ids, mask, step_mask, nu_grid, num_folds
     termination are never read, so they may hold anything."""
     used = jnp.ones(fold_ids.shape, bool) if mask is None else mask
     ok = jnp.all(~used | ((fold_ids >= 0) & (fold_ids < num_folds)))
-    phi, actions = per_step
-    alive = jnp.ones(actions.shape, bool) if step_mask is None else step_mask
-    ok &= jnp.all(jnp.isfinite(phi) | ~alive[..., None])
-    ok &= jnp.all(jnp.isfinite(actions) | ~alive)
+    ok &= checks.steps_usable(*per_step, step_mask)
     for x in per_episode:
         ok &= jnp.all(jnp.isfinite(x))
     return ok & jnp.isfinite(nu_grid)

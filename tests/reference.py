@@ -30,8 +30,16 @@ def log_p_trajectory(phi_e, a_e, k, sigma, alive_e=None):
     return sum(log_pi(a_e[n], phi_e[n], k, sigma) for n in steps)
 
 
+def _nu_of(nu, e):
+    """Episode ``e``'s flattening: ``nu`` is one number or one per episode."""
+    return nu[e] if np.ndim(nu) else nu
+
+
 def aiw_fit(phi, actions, returns, log_w, nu, mask=None, step_mask=None):
-    """Eq. (7) with c_d = R'(d) w(d)^nu; no floor, no ridge."""
+    """Eq. (7) with c_d = R'(d) w(d)^nu_d; no floor, no ridge.
+
+    ``nu`` is one number for every episode (the paper's common value) or a
+    sequence of one per episode (Sec. 3.1's "different for each D^l")."""
     phi = np.asarray(phi, np.float64)
     actions = np.asarray(actions, np.float64)
     num_episodes, num_steps, b = phi.shape
@@ -45,7 +53,7 @@ def aiw_fit(phi, actions, returns, log_w, nu, mask=None, step_mask=None):
     for e in range(num_episodes):
         if not mask[e]:
             continue
-        c = returns[e] * math.exp(nu * log_w[e])
+        c = returns[e] * math.exp(_nu_of(nu, e) * log_w[e])
         for n in range(num_steps):
             if not step_mask[e, n]:
                 continue
@@ -59,7 +67,7 @@ def aiw_fit(phi, actions, returns, log_w, nu, mask=None, step_mask=None):
     for e in range(num_episodes):
         if not mask[e]:
             continue
-        c = returns[e] * math.exp(nu * log_w[e])
+        c = returns[e] * math.exp(_nu_of(nu, e) * log_w[e])
         for n in range(num_steps):
             if step_mask[e, n]:
                 rss += c * (actions[e, n] - k @ phi[e, n]) ** 2
@@ -82,7 +90,7 @@ def iwcv_scores(
     step_mask=None,
 ):
     """K-fold IWCV of Sec. 3.2 with the fitted policy's weight (docs/design.md,
-    D1)."""
+    D1). Each candidate of ``nu_grid`` is a number or one ``nu`` per episode."""
     num_episodes = len(returns_fit)
     if mask is None:
         mask = np.ones(num_episodes, bool)

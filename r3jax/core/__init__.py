@@ -3,7 +3,8 @@
 What research code needs to write its own improver, from per-episode
 sufficient statistics (:class:`EpisodeStats`): the AIW fit of Eq. (7)
 (:func:`fit_from_stats`), the IWCV curve of Sec. 3.2
-(:func:`iwcv_scores_from_stats`) and its argmax (:func:`select_nu`), the
+(:func:`iwcv_scores_from_stats`) and its argmax (:func:`select_nu`, or
+:func:`select_nu_and_rho` over R^3-age's grid), the
 trajectory log-likelihoods behind every importance weight, and Eq. (9).
 """
 
@@ -12,6 +13,7 @@ from r3jax.core.iwcv import (
     iwcv_scores,
     iwcv_scores_from_stats,
     select_nu,
+    select_nu_and_rho,
     stratified_folds,
 )
 from r3jax.core.policy import GaussianPolicy, affine_features, linear_features
@@ -37,6 +39,7 @@ __all__ = [
     "linear_features",
     "log_importance_weights",
     "select_nu",
+    "select_nu_and_rho",
     "stratified_folds",
     "trajectory_log_likelihood",
     "transform_returns",

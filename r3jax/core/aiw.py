@@ -12,7 +12,9 @@ terminated (``N_d = N`` when it never does; :mod:`r3jax.core.stats`), so the
 paper's ``N sum_d c_d`` becomes ``sum_d c_d N_d``, the same thing for
 episodes of equal length.
 
-``nu = 0`` is NIW (no importance weight), ``nu = 1`` is IW.
+``nu = 0`` is NIW (no importance weight), ``nu = 1`` is IW. ``nu`` may also
+be one value per episode, ``c_d = R'(d) w(d)^{nu_d}``: Sec. 3.1 allows a
+different flattening for each dataset ``D^l`` (R^3-age, docs/design.md, D19).
 
 Numerics (docs/design.md, D5): ``c_d`` is formed in log space,
 ``log c_d = log R'(d) + nu log w(d)``, and the maximum over the used episodes
@@ -53,12 +55,18 @@ def normalised_log_weights(log_c: jax.Array, mask: jax.Array) -> jax.Array:
 
 def flattened_log_weights(log_w: jax.Array, nu: jax.Array) -> jax.Array:
     """``nu * log w``, with ``nu = 0`` giving exactly 0 even where ``log w`` is
-    infinite (so NIW never sees an importance weight)."""
+    infinite (so NIW never sees an importance weight).
+
+    ``nu`` is a scalar or broadcasts against ``log_w`` (one per episode).
+    """
     return jnp.where(nu == 0, 0.0, nu * log_w)
 
 
 def log_em_weights(returns: jax.Array, log_w: jax.Array, nu: jax.Array) -> jax.Array:
-    """``log c_d = log R'(d) + nu log w(d)``; ``R'(d) <= 0`` gives ``-inf``."""
+    """``log c_d = log R'(d) + nu_d log w(d)``; ``R'(d) <= 0`` gives ``-inf``.
+
+    ``nu``: a scalar, or ``[E]`` like ``returns`` and ``log_w``.
+    """
     return jnp.log(jnp.maximum(returns, 0.0)) + flattened_log_weights(log_w, nu)
 
 
@@ -147,7 +155,8 @@ def fit_from_stats(
       returns: ``[E]`` non-negative EM weights ``R'(d)``; entries ``<= 0`` get
         zero weight.
       log_w: ``[E]`` log importance weights toward the current policy.
-      nu: scalar flattening parameter in [0, 1].
+      nu: flattening parameter in [0, 1]: a scalar for every episode, or
+        ``[E]``, one per episode.
       mask: optional ``[E]`` booleans; ``False`` switches an episode off.
       sigma_floor: lower bound on the returned ``sigma``.
       ridge: relative ridge added to the Gram matrix; default

@@ -26,6 +26,11 @@ where ``R(d)`` is the untransformed return (D3). The normaliser
 ``nu_hat = argmax_nu J(nu)``, ties going to the smallest ``nu``
 (:func:`select_nu`). All ``G x K`` fits and scores are vectorised: one call, no
 Python loop over ``nu`` or folds.
+
+A candidate may also be one ``nu`` per episode (a row of an ``[G, E]`` grid):
+Sec. 3.1's flattening "different for each ``D^l``". R^3-age scores the
+``G x R`` grid ``nu_l = nu0 rho^(L - l)`` this way and picks its argmax with
+:func:`select_nu_and_rho` (docs/design.md, D19).
 """
 
 from functools import partial
@@ -169,7 +174,11 @@ def iwcv_scores_from_stats(
     mask: jax.Array | None = None,
     sigma_floor: float | jax.Array = SIGMA_FLOOR,
 ) -> jax.Array:
-    """:func:`iwcv_scores` from per-episode sufficient statistics: ``[G]``."""
+    """:func:`iwcv_scores` from per-episode sufficient statistics: ``[G]``.
+
+    ``nu_grid`` is ``[G]`` (one ``nu`` per candidate) or ``[G, E]`` (one per
+    candidate and episode); the other arguments are as in :func:`iwcv_scores`.
+    """
     if normalizer not in NORMALIZERS:
         raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {normalizer!r}")
     if mask is None:
@@ -220,7 +229,8 @@ def iwcv_scores(
       log_w_current: ``[E]`` log importance weights toward the current policy
         ``theta_L``, flattened by ``nu`` inside the fits.
       fold_ids: ``[E]`` ints in ``[0, K)``, e.g. from :func:`stratified_folds`.
-      nu_grid: ``[G]`` candidate flattening parameters.
+      nu_grid: ``[G]`` candidate flattening parameters, or ``[G, E]``: one
+        ``nu`` per candidate and episode.
       K: number of folds (static).
       normalizer: ``"stable"``, ``"ordinary"`` or ``"pooled"`` (module doc).
       mask: optional ``[E]`` booleans switching episodes off.
@@ -260,3 +270,34 @@ def select_nu(scores: jax.Array, nu_grid: jax.Array) -> jax.Array:
     best = jnp.max(scores)
     tolerance = 64 * jnp.finfo(scores.dtype).eps * jnp.abs(best)
     return nu_grid[jnp.argmax(scores >= best - tolerance)]
+
+
+def select_nu_and_rho(
+    scores: jax.Array, nu_grid: jax.Array, rho_grid: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The argmax ``(nu0, rho)`` of an IWCV grid ``scores: [G, R]``.
+
+    Args:
+      scores: ``[G, R]`` IWCV scores of the candidates ``(nu_grid[g],
+        rho_grid[r])``.
+      nu_grid: ``[G]``; rho_grid: ``[R]``.
+
+    Returns:
+      ``(nu0, rho, r)``: the chosen values and the column ``r`` of ``rho``.
+
+    Ties (within ``64 eps |max|``, as in :func:`select_nu`) go to the smallest
+    ``nu0`` and then to the largest ``rho``, by value: the least flattening,
+    then the least difference between datasets (``rho = 1`` is R^3's common
+    ``nu``). With ``nu0 = 0`` every ``rho`` gives the NIW fit, so such ties are
+    real, and the choice then reports ``rho = 1`` when the grid holds it. With
+    a single ``rho = 1`` and an ascending ``nu_grid`` this is
+    :func:`select_nu`.
+    """
+    best = jnp.max(scores)
+    tolerance = 64 * jnp.finfo(scores.dtype).eps * jnp.abs(best)
+    tied = scores >= best - tolerance  # [G, R]
+    nu0 = jnp.min(jnp.where(tied, nu_grid[:, None], jnp.inf))
+    tied &= nu_grid[:, None] == nu0
+    rho = jnp.max(jnp.where(tied, rho_grid[None, :], -jnp.inf))
+    column = jnp.argmax(jnp.any(tied, axis=0) & (rho_grid == rho))
+    return nu0, rho, column

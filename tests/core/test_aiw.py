@@ -155,3 +155,24 @@ def test_solve_spd_matches_numpy(x64, size):
     np.testing.assert_allclose(
         got, np.linalg.solve(matrices, rhs[..., None])[..., 0], rtol=1e-9, atol=1e-10
     )
+
+
+def test_per_episode_nu_matches_reference(x64):
+    # Sec. 3.1: a different flattening for each episode (R^3-age gives each
+    # dataset its own); a constant vector is the scalar nu exactly.
+    p = random_problem(seed=9)
+    nu = np.linspace(0.05, 1.0, 10)
+    k_ref, sigma_ref = reference.aiw_fit(
+        p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu
+    )
+    k, sigma = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu)
+    np.testing.assert_allclose(k, k_ref, rtol=1e-9)
+    np.testing.assert_allclose(sigma, sigma_ref, rtol=1e-9)
+    args = (p["phi"], p["actions"], p["returns_fit"], p["log_w"])
+    for a, b in zip(aiw_fit(*args, np.full(10, 0.4)), aiw_fit(*args, 0.4), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Zero entries are NIW for their episodes even where log w is infinite.
+    log_w = np.where(np.arange(10) < 3, np.inf, p["log_w"])
+    nu_zero = np.where(np.arange(10) < 3, 0.0, 0.5)
+    k, sigma = aiw_fit(p["phi"], p["actions"], p["returns_fit"], log_w, nu_zero)
+    assert np.all(np.isfinite(k)) and np.isfinite(sigma)

@@ -183,3 +183,47 @@ def test_select_nu_breaks_rounding_ties_toward_small_nu():
     assert float(select_nu(flat, grid)) == 0.0
     peaked = jnp.array([-3.0, -2.0, -1.0, -2.0, -3.0])
     assert float(select_nu(peaked, grid)) == 0.5
+
+
+def test_per_episode_nu_grid_matches_reference(x64):
+    # A [G, E] grid: every candidate gives each episode its own nu (R^3-age);
+    # constant rows are the [G] grid exactly.
+    p = random_problem(seed=17, num_episodes=15)
+    folds = np.asarray(_folds(15, 5))
+    ages = 2 - np.arange(15) // 5  # three datasets, the last the newest
+    grid = np.array([[nu0 * rho**age for age in ages] for nu0, rho in GRID_2D])
+    args = (p["phi"], p["actions"], p["returns_fit"], p["returns_eval"])
+    rest = (p["log_p_behaviour"], p["log_w"], folds)
+    expected = reference.iwcv_scores(*args, *rest, grid, 5, "pooled")
+    scores = iwcv_scores(*args, *rest, grid, 5, "pooled")
+    assert scores.shape == (len(GRID_2D),)
+    np.testing.assert_allclose(scores, expected, rtol=1e-8)
+    constant = np.repeat(GRID[:, None], 15, axis=1)
+    np.testing.assert_array_equal(
+        iwcv_scores(*args, *rest, constant, 5, "pooled"),
+        iwcv_scores(*args, *rest, GRID, 5, "pooled"),
+    )
+
+
+GRID_2D = [(0.0, 0.5), (0.5, 0.5), (0.5, 1.0), (1.0, 0.25), (1.0, 1.0)]
+
+
+def test_select_nu_and_rho_breaks_ties_toward_small_nu_then_large_rho():
+    from r3jax.core.iwcv import select_nu, select_nu_and_rho
+
+    nu_grid, rho_grid = jnp.array([0.0, 0.5, 1.0]), jnp.array([0.5, 1.0, 0.75])
+    # nu0 = 0 is NIW whatever rho is: a three-way tie that must report rho = 1.
+    scores = jnp.array([[-1.0, -1.0, -1.0], [-2.0, -3.0, -2.5], [-4.0, -4.0, -4.0]])
+    nu0, rho, column = select_nu_and_rho(scores, nu_grid, rho_grid)
+    assert (float(nu0), float(rho), int(column)) == (0.0, 1.0, 1)
+    scores = jnp.array([[-3.0, -3.0, -3.0], [-2.0, -1.0, -1.0], [-2.0, -1.0, -4.0]])
+    nu0, rho, column = select_nu_and_rho(scores, nu_grid, rho_grid)
+    assert (float(nu0), float(rho), int(column)) == (0.5, 1.0, 1)
+    peaked = jnp.array([[-3.0, -3.0, -3.0], [-2.0, -2.0, -0.5], [-2.0, -1.0, -4.0]])
+    nu0, rho, column = select_nu_and_rho(peaked, nu_grid, rho_grid)
+    assert (float(nu0), float(rho), int(column)) == (0.5, 0.75, 2)
+    # One column of rho = 1 is select_nu.
+    curve = jnp.array([-0.0882179, -0.08821791, -0.0882179, -0.08821789, -0.0882179])
+    grid = jnp.linspace(0.0, 1.0, 5)
+    nu0, rho, _ = select_nu_and_rho(curve[:, None], grid, jnp.ones(1))
+    assert float(nu0) == float(select_nu(curve, grid)) and float(rho) == 1.0

@@ -125,3 +125,12 @@ def iwcv_scores(
         else:
             scores.append(sum(fold_scores) / num_folds)
     return np.array(scores)
+
+
+def best_episodes(em_weights, mask, n):
+    """RWR-best's choice: the ``n`` masked episodes of largest ``R'(d)``, ties
+    to the later slot; all of them when ``n <= 0``. A boolean list."""
+    used = [e for e in range(len(em_weights)) if mask[e]]
+    ranked = sorted(used, key=lambda e: (-em_weights[e], -e))
+    keep = ranked if n <= 0 else ranked[:n]
+    return [e in keep for e in range(len(em_weights))]

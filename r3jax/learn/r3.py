@@ -6,7 +6,8 @@ R^3 is the generic loop of :mod:`r3jax.learn.loop` (collect ``D^L``, buffer
 (fixed: NIW ``nu = 0``, IW ``nu = 1``, or any value; or by K-fold IWCV over a
 grid: R^3, Sec. 3.2) and refit ``theta_{L+1} = AIW(nu)`` on the whole buffer
 with the importance weights ``w = P(d; theta_L) / P(d; theta_l)`` (Eq. (7)).
-With ``reuse`` off it is plain RWR on ``D^L`` alone.
+With ``reuse`` off it is plain RWR on ``D^L`` alone; with ``best_n`` set it
+is RWR-best, RWR on the ``n`` buffered episodes of largest return.
 
 Static configuration (:class:`R3Config`: shapes and loop lengths) is separate
 from traced hyper-parameters (:class:`Hyperparams`: ``nu``, ``gamma``, the
@@ -122,6 +123,9 @@ class Hyperparams(NamedTuple):
       task_params: the task's parameter pytree.
       reuse: fit on the whole buffer ``D^1..D^L`` (R^3, NIW, IW) or, when
         false, on ``D^L`` alone (plain RWR without sample reuse).
+      best_n: int; when positive, fit on only the ``best_n`` episodes with the
+        largest EM weights ``R'(d)`` among those ``reuse`` selects (RWR-best,
+        :func:`best_episodes`); 0 uses them all.
     """
 
     nu: jax.Array
@@ -134,6 +138,7 @@ class Hyperparams(NamedTuple):
     init_sigma: jax.Array
     task_params: Any
     reuse: jax.Array
+    best_n: jax.Array
 
 
 def hyperparams(
@@ -149,6 +154,7 @@ def hyperparams(
     init_sigma=0.2,
     task_params: Any = None,
     reuse: bool = True,
+    best_n: int = 0,
 ) -> Hyperparams:
     """:class:`Hyperparams` with the paper's defaults, as arrays."""
     as_array = jnp.asarray
@@ -163,6 +169,7 @@ def hyperparams(
         init_sigma=as_array(init_sigma, float),
         task_params=task.default_params() if task_params is None else task_params,
         reuse=as_array(reuse, bool),
+        best_n=as_array(best_n, jnp.int32),
     )
 
 
@@ -190,6 +197,29 @@ def newest_dataset(buffer: Buffer) -> jax.Array:
     return buffer.mask & (buffer.dataset_id == newest)
 
 
+def best_episodes(em_weights: jax.Array, use: jax.Array, n: jax.Array) -> jax.Array:
+    """The ``[C]`` mask of the ``n`` used episodes with the largest ``R'(d)``.
+
+    The selection of RWR-best, the reuse heuristic of PoWER (Kober and
+    Peters; the paper's ref. [6]): keep the ``n`` best episodes of the whole
+    history and regress on them with their EM weights alone. ``n`` is traced;
+    ``n <= 0`` keeps all of ``use``, and so does ``n`` beyond its count. Ties
+    in ``R'`` go to the later slot (the newer dataset, the nearer to the
+    current policy), so the choice is deterministic.
+
+    Args:
+      em_weights: ``[C]`` EM weights ``R'(d)`` of one subsystem.
+      use: ``[C]`` booleans, the episodes to choose from.
+      n: int, how many to keep.
+    """
+    slots = em_weights.shape[0]
+    score = jnp.where(use, em_weights, -jnp.inf)
+    # Largest R' first; among equal R', the latest slot first.
+    order = jnp.lexsort((-jnp.arange(slots), -score))
+    rank = jnp.zeros(slots, jnp.int32).at[order].set(jnp.arange(slots, dtype=jnp.int32))
+    return use & ((n <= 0) | (rank < n))
+
+
 def r3_improver(config: R3Config) -> Improver:
     """AIW (Eq. (7)) with ``nu`` fixed or chosen by K-fold IWCV (Sec. 3.2).
 
@@ -198,13 +228,16 @@ def r3_improver(config: R3Config) -> Improver:
     ``hp.nu_grid``, then ``nu = argmax`` (``hp.select_nu``, R^3) or
     ``hp.nu`` (NIW, IW, any fixed AIW), and the refit on the buffer. With
     ``hp.reuse`` false only ``D^L`` is used: plain RWR (Eq. (6)), whose
-    on-policy weights are all 1 so that ``nu`` does not matter.
-    The learner has no state of its own.
+    on-policy weights are all 1 so that ``nu`` does not matter. With
+    ``hp.best_n = n > 0`` only the ``n`` episodes of largest ``R'(d)`` are
+    used (per subsystem, :func:`best_episodes`): with ``nu = 0`` that is
+    RWR-best, PoWER's reuse heuristic. The learner has no state of its own.
     """
 
     def choose_and_fit(use, k, sigma, fold_ids, hp, sub):
         """Choose ``nu`` and refit for one subsystem (``sub``: its ``[C]`` leaves)."""
         stats, returns, em_weights, log_p_behaviour = sub
+        use = best_episodes(em_weights, use, hp.best_n)
         log_w = trajectory_log_likelihood(stats, k, sigma) - log_p_behaviour
         scores = iwcv_scores_from_stats(
             stats,

@@ -1,0 +1,206 @@
+"""RWR-best: one improvement step against the float64 reference, degenerate
+buffers, the machinery (jit, vmap, keys) and learning on the plate."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from r3jax.core.policy import GaussianPolicy
+from r3jax.core.returns import transform_returns
+from r3jax.core.stats import episode_stats
+from r3jax.learn.buffer import Buffer
+from r3jax.learn.r3 import R3Config, best_episodes, hyperparams, make_r3, r3_improver
+from r3jax.runner.experiments import stack
+from r3jax.tasks.plate import Plate
+from tests import reference
+
+TASK = Plate()
+#: The improver alone, on hand-made buffers of 4 datasets of M = 5 episodes.
+STEP = R3Config(task=TASK, iterations=4, episodes=5, folds=5, normalizer="pooled")
+IMPROVE = r3_improver(STEP)
+FLOOR = 1e-3
+#: Scenarios of the whole loop, as the runner builds them: one program.
+SCENARIOS = {
+    "NIW": hyperparams(TASK),
+    "R3": hyperparams(TASK, select_nu=True),
+    "RWR-best": hyperparams(TASK, best_n=5),
+}
+SMALL = R3Config(
+    task=TASK, iterations=3, episodes=5, steps=6, eval_episodes=8, normalizer="pooled"
+)
+LOOP = make_r3(SMALL)
+
+
+def fixed_buffer(seed, filled=3, datasets=4, m=5, steps=6, sigma=0.3):
+    """A buffer of ``datasets * m`` slots, the first ``filled`` datasets full.
+
+    Dataset ``l`` is drawn by its own policy ``k_l = k_0 + 0.1 l``: returns the
+    buffer, the raw ``phi [C, N, 2]`` and ``actions [C, N]`` of its one
+    subsystem, and a current policy near the newest behaviour policy.
+    """
+    rng = np.random.default_rng(seed)
+    c = datasets * m
+    dataset_id = np.arange(c) // m
+    k_behaviour = np.array([-0.3, -0.2]) + 0.1 * dataset_id[:, None]
+    phi = rng.normal(size=(c, steps, 2))
+    actions = np.einsum("enb,eb->en", phi, k_behaviour)
+    actions += sigma * rng.normal(size=(c, steps))
+    returns = -rng.uniform(0.5, 2.0, size=c)
+    log_p = [
+        reference.log_p_trajectory(phi[e], actions[e], k_behaviour[e], sigma)
+        for e in range(c)
+    ]
+    stats = episode_stats(jnp.asarray(phi), jnp.asarray(actions))
+    sub = lambda x: jnp.asarray(x)[:, None]  # noqa: E731  one subsystem: [C, 1, ...]
+    buffer = Buffer(
+        stats=jax.tree.map(sub, stats),
+        returns=sub(returns),
+        em_weights=sub(transform_returns(jnp.asarray(returns))),
+        log_p_behaviour=sub(np.asarray(log_p)),
+        dataset_id=jnp.asarray(dataset_id, jnp.int32),
+        mask=jnp.asarray(dataset_id < filled),
+    )
+    k_now = np.array([-0.3, -0.2]) + 0.1 * (filled - 1) + 0.05
+    policy = GaussianPolicy(jnp.asarray(k_now)[None], jnp.full((1,), 0.8 * sigma))
+    return buffer, phi, actions, policy
+
+
+@pytest.fixture(scope="module")
+def improve_jit():
+    return jax.jit(IMPROVE.improve)
+
+
+@pytest.fixture(scope="module")
+def train_jit():
+    return jax.jit(LOOP.train)
+
+
+@pytest.fixture(scope="module")
+def train_scenarios():
+    return jax.jit(jax.vmap(jax.vmap(LOOP.train, (0, None)), (None, 0)))
+
+
+def test_best_episodes_keeps_the_largest_and_breaks_ties_to_the_latest():
+    em = jnp.array([3.0, 1.0, 3.0, 2.0, 3.0, 9.0])
+    use = jnp.array([True, True, True, True, True, False])  # slot 5 is empty
+    chosen = lambda n: np.flatnonzero(best_episodes(em, use, n)).tolist()  # noqa: E731
+    assert chosen(2) == [2, 4]
+    assert chosen(4) == [0, 2, 3, 4]
+    assert chosen(0) == chosen(5) == chosen(100) == [0, 1, 2, 3, 4]
+    for n in range(6):
+        expected = reference.best_episodes(np.asarray(em), np.asarray(use), n)
+        assert chosen(n) == np.flatnonzero(expected).tolist()
+
+
+@pytest.mark.parametrize("best_n", [1, 4, 11])
+def test_rwr_best_step_matches_reference(x64, improve_jit, best_n):
+    """The fit on the ``n`` best of 15 filled slots (11 of them: ties none)."""
+    buffer, phi, actions, policy = fixed_buffer(seed=best_n)
+    hp = hyperparams(TASK, best_n=best_n, sigma_floor=FLOOR)
+    new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hp)
+    em, mask = np.asarray(buffer.em_weights[:, 0]), np.asarray(buffer.mask)
+    chosen = reference.best_episodes(em, mask, best_n)
+    k, sigma = reference.aiw_fit(phi, actions, em, np.zeros(20), 0.0, chosen)
+    np.testing.assert_allclose(new.k[0], k, rtol=1e-6)
+    np.testing.assert_allclose(new.sigma[0], max(sigma, FLOOR), rtol=1e-6)
+    assert float(info.nu[0]) == 0.0
+    np.testing.assert_allclose(info.ess[0], best_n, rtol=1e-12)
+
+
+def test_rwr_best_with_n_at_least_the_buffer_is_niw(x64, improve_jit):
+    buffer, _, _, policy = fixed_buffer(seed=3)
+    key = jax.random.key(1)
+    niw = improve_jit(key, buffer, policy, (), hyperparams(TASK))
+    for n in (15, 20):
+        best = improve_jit(key, buffer, policy, (), hyperparams(TASK, best_n=n))
+        for a, b in zip(jax.tree.leaves(best), jax.tree.leaves(niw), strict=True):
+            np.testing.assert_array_equal(a, b)
+
+
+DEGENERATE = ("zero EM weights", "one episode", "sigma at its floor")
+
+
+def _degenerate(case):
+    buffer, _, _, policy = fixed_buffer(seed=5)
+    if case == "zero EM weights":
+        buffer = buffer._replace(em_weights=jnp.zeros_like(buffer.em_weights))
+    elif case == "one episode":
+        buffer = buffer._replace(mask=jnp.arange(20) == 0)
+    else:
+        # Behaviour and current sigma at the floor: every old episode's
+        # log-weight is of order -1e5, and its weight underflows.
+        buffer, _, _, policy = fixed_buffer(seed=5, sigma=FLOOR)
+        policy = policy._replace(sigma=jnp.full((1,), FLOOR))
+    return buffer, policy
+
+
+@pytest.mark.parametrize("case", DEGENERATE)
+@pytest.mark.parametrize("hp", [hyperparams(TASK, best_n=3)], ids=["RWR-best"])
+def test_degenerate_buffers_give_finite_policies(improve_jit, case, hp):
+    buffer, policy = _degenerate(case)  # float32, where underflow bites
+    new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hp)
+    for leaf in jax.tree.leaves((new, info)):
+        assert np.all(np.isfinite(leaf)), case
+    assert float(new.sigma[0]) >= FLOOR * (1 - 1e-6)
+
+
+def test_jit_matches_no_jit(improve_jit):
+    buffer, _, _, policy = fixed_buffer(seed=7)
+    key = jax.random.key(2)
+    for name in ("RWR-best",):
+        hp = SCENARIOS[name]
+        jitted = improve_jit(key, buffer, policy, (), hp)
+        with jax.disable_jit():
+            eager = IMPROVE.improve(key, buffer, policy, (), hp)
+        for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
+            np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5, err_msg=name)
+
+
+def test_scenarios_vmap_together_like_a_python_loop(train_jit, train_scenarios):
+    names = list(SCENARIOS)
+    keys = jax.random.split(jax.random.key(3), 2)
+    batched = train_scenarios(keys, stack([SCENARIOS[n] for n in names]))[1]
+    for s, name in enumerate(names):
+        for t in range(2):
+            single = train_jit(keys[t], SCENARIOS[name])[1]
+            for a, b in zip(
+                jax.tree.leaves(batched), jax.tree.leaves(single), strict=True
+            ):
+                np.testing.assert_allclose(a[s, t], b, rtol=1e-5, atol=1e-6)
+
+
+def test_same_key_same_result(train_jit):
+    hp = SCENARIOS["RWR-best"]
+    a = train_jit(jax.random.key(4), hp)[1]
+    b = train_jit(jax.random.key(4), hp)[1]
+    c = train_jit(jax.random.key(5), hp)[1]
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert not np.array_equal(a.expected_return, c.expected_return)
+    # The selection reads R', so RWR-best departs from NIW once the buffer
+    # holds more than n = 5 episodes, and not before.
+    niw = train_jit(jax.random.key(4), SCENARIOS["NIW"])[1]
+    np.testing.assert_array_equal(a.k[:2], niw.k[:2])
+    assert not np.array_equal(a.k[2], niw.k[2])
+    np.testing.assert_allclose(a.info.ess, 5.0, rtol=1e-5)
+
+
+def test_rwr_best_learns_on_the_plate():
+    """Ten iterations of RWR-best (n = 10) must gain clearly over theta_1.
+
+    Measured (seed 42, 8 trials, M = 5): the mean J rises by 0.37 (s.e. 0.04)
+    and every trial gains; over seeds 7, 1, 2 the gain is 0.29, 0.39, 0.26.
+    NIW gains 0.20 here, and an inverted selection (the n *worst* episodes)
+    loses 0.05 to 0.39.
+    """
+    config = R3Config(
+        task=TASK, iterations=10, episodes=5, eval_episodes=100, normalizer="pooled"
+    )
+    train = jax.jit(jax.vmap(make_r3(config).train, (0, None)))
+    keys = jax.random.split(jax.random.key(42), 8)
+    hp = hyperparams(TASK, best_n=10)
+    returns = np.asarray(train(keys, hp)[1].expected_return[..., 0])  # [T, L]
+    gain = returns[:, -3:].mean(axis=1) - returns[:, 0]
+    assert gain.mean() > 0.2, f"mean gain {gain.mean():.3f}"
+    assert (gain > 0).mean() >= 0.75

@@ -134,3 +134,33 @@ def best_episodes(em_weights, mask, n):
     ranked = sorted(used, key=lambda e: (-em_weights[e], -e))
     keep = ranked if n <= 0 else ranked[:n]
     return [e in keep for e in range(len(em_weights))]
+
+
+def dataset_ages(dataset_ids, mask):
+    """R^3-age's exponents ``max(L - 1 - l, 0)``, ``L`` the newest filled
+    dataset (its own weights are 1); 0 for empty slots."""
+    newest = max(dataset_ids[e] for e in range(len(mask)) if mask[e])
+    return [
+        max(newest - 1 - dataset, 0) if used else 0
+        for dataset, used in zip(dataset_ids, mask, strict=True)
+    ]
+
+
+def age_flattening(nu0, rho, ages):
+    """Sec. 3.1's per-dataset flattening of R^3-age: ``nu_l = nu0 rho^age``."""
+    return [nu0 * rho**age for age in ages]
+
+
+def select_nu_and_rho(scores, nu_grid, rho_grid):
+    """argmax over ``scores[g][r]``; ties (within ``64 eps |max|`` in float64)
+    to the smallest ``nu0``, then the largest ``rho``."""
+    best = max(max(row) for row in scores)
+    tolerance = 64 * np.finfo(np.float64).eps * abs(best)
+    tied = [
+        (nu_grid[g], -rho_grid[r])
+        for g in range(len(nu_grid))
+        for r in range(len(rho_grid))
+        if scores[g][r] >= best - tolerance
+    ]
+    nu0, minus_rho = min(tied)
+    return nu0, -minus_rho

@@ -7,7 +7,10 @@ R^3 is the generic loop of :mod:`r3jax.learn.loop` (collect ``D^L``, buffer
 grid: R^3, Sec. 3.2) and refit ``theta_{L+1} = AIW(nu)`` on the whole buffer
 with the importance weights ``w = P(d; theta_L) / P(d; theta_l)`` (Eq. (7)).
 With ``reuse`` off it is plain RWR on ``D^L`` alone; with ``best_n`` set it
-is RWR-best, RWR on the ``n`` buffered episodes of largest return.
+is RWR-best, RWR on the ``n`` buffered episodes of largest return. R^3-age
+(Sec. 3.1's "different for each ``D^l``"; docs/design.md, D19) gives each
+dataset its own flattening ``nu_l = nu0 rho^(L-1-l)`` and chooses ``(nu0,
+rho)`` by IWCV over ``nu_grid x age_grid``.
 
 Static configuration (:class:`R3Config`: shapes and loop lengths) is separate
 from traced hyper-parameters (:class:`Hyperparams`: ``nu``, ``gamma``, the
@@ -37,7 +40,7 @@ from r3jax.core.iwcv import (
     NORMALIZERS,
     check_fold_layout,
     iwcv_scores_from_stats,
-    select_nu,
+    select_nu_and_rho,
     stratified_folds,
 )
 from r3jax.core.policy import GaussianPolicy, linear_features
@@ -70,6 +73,10 @@ class R3Config:
       normalizer: IWCV normaliser, ``"stable"``, ``"ordinary"`` or ``"pooled"``.
       eval_episodes: Monte Carlo episodes per estimate of ``J(theta_L)``.
       nu_grid_size: number ``G`` of IWCV candidates in ``Hyperparams.nu_grid``.
+      age_grid_size: number ``R`` of IWCV candidates in ``Hyperparams.age_grid``
+        (R^3-age's decays ``rho``); every scenario of a program scores the
+        ``G x R`` grid, so IWCV costs ``R`` times R^3's. 1 (``age_grid =
+        [1]``) is R^3.
     """
 
     task: Task
@@ -81,6 +88,7 @@ class R3Config:
     normalizer: str = "stable"
     eval_episodes: int = 300
     nu_grid_size: int = 11
+    age_grid_size: int = 1
 
     def __post_init__(self):
         for name in (
@@ -89,6 +97,7 @@ class R3Config:
             "steps",
             "eval_episodes",
             "nu_grid_size",
+            "age_grid_size",
         ):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -112,9 +121,16 @@ class Hyperparams(NamedTuple):
     """Traced numbers: a sweep vmaps over these without recompiling.
 
     Attributes:
-      nu: fixed flattening parameter, used when ``select_nu`` is false.
-      select_nu: choose ``nu`` by IWCV over ``nu_grid`` (R^3) instead.
-      nu_grid: ``[G]`` IWCV candidates.
+      nu: fixed flattening parameter, used when ``select_nu`` is false (with
+        ``age_decay``: ``nu`` of the newest off-policy dataset).
+      select_nu: choose ``nu`` (with ``age_grid`` of ones: R^3) or ``(nu0,
+        rho)`` (R^3-age) by IWCV over ``nu_grid x age_grid`` instead.
+      nu_grid: ``[G]`` IWCV candidates for ``nu`` (``nu0``).
+      age_grid: ``[R]`` IWCV candidates for the decay ``rho`` in (0, 1] of
+        R^3-age, which flattens dataset ``D^l`` by ``nu_l = nu0
+        rho^(L-1-l)`` (:func:`dataset_flattening`); all ones is R^3.
+      age_decay: the fixed ``rho`` used when ``select_nu`` is false (1: one
+        ``nu`` for every dataset, as NIW, IW and AIW).
       gamma: discount factor.
       sigma_floor: lower bound on every learned ``sigma``.
       init_k_low, init_k_high: the initial gains are ``k ~ U[low, high]``
@@ -131,6 +147,8 @@ class Hyperparams(NamedTuple):
     nu: jax.Array
     select_nu: jax.Array
     nu_grid: jax.Array
+    age_grid: jax.Array
+    age_decay: jax.Array
     gamma: jax.Array
     sigma_floor: jax.Array
     init_k_low: jax.Array
@@ -147,6 +165,8 @@ def hyperparams(
     nu: float = 0.0,
     select_nu: bool = False,
     nu_grid=tuple(i / 10 for i in range(11)),
+    age_grid=(1.0,),
+    age_decay: float = 1.0,
     gamma: float = 0.95,
     sigma_floor: float = SIGMA_FLOOR,
     init_k_low=0.0,
@@ -162,6 +182,8 @@ def hyperparams(
         nu=as_array(nu, float),
         select_nu=as_array(select_nu, bool),
         nu_grid=as_array(nu_grid, float),
+        age_grid=as_array(age_grid, float),
+        age_decay=as_array(age_decay, float),
         gamma=as_array(gamma, float),
         sigma_floor=as_array(sigma_floor, float),
         init_k_low=as_array(init_k_low, float),
@@ -176,8 +198,10 @@ def hyperparams(
 class R3Info(NamedTuple):
     """What the R^3 improver reports on each update ``theta_L -> theta_{L+1}``."""
 
-    nu: jax.Array  # [A] flattening parameter used for theta_{L+1}
-    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (computed in every mode)
+    nu: jax.Array  # [A] flattening parameter used for theta_{L+1} (R3-age: nu0)
+    rho: jax.Array  # [A] R3-age's decay across datasets; 1 in the other modes
+    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid at the argmax rho (every mode)
+    iwcv_age: jax.Array  # [A, G, R] IWCV scores over nu_grid x age_grid
     ess: jax.Array  # [A] effective sample size of the flattened weights w^nu
     em_ess: jax.Array  # [A] effective sample size of the regression weights R' w^nu
 
@@ -195,6 +219,31 @@ def newest_dataset(buffer: Buffer) -> jax.Array:
     """``D^L``'s mask ``[C]``: the filled slots of the latest dataset."""
     newest = jnp.max(jnp.where(buffer.mask, buffer.dataset_id, -1))
     return buffer.mask & (buffer.dataset_id == newest)
+
+
+def dataset_ages(buffer: Buffer) -> jax.Array:
+    """R^3-age's exponent of every slot, ``max(L - 1 - l, 0)``: ``[C]`` ints.
+
+    ``L`` is the newest dataset in the buffer. Its own episodes were drawn by
+    the current policy ``theta_L``, so their weights are exactly 1 and any
+    ``nu`` leaves them alone: the age counts from ``D^{L-1}``, the newest
+    off-policy dataset (age 0, like ``D^L``). Empty slots get 0.
+    """
+    newest = jnp.max(jnp.where(buffer.mask, buffer.dataset_id, -1))
+    age = jnp.where(buffer.mask, newest - 1 - buffer.dataset_id, 0)
+    return jnp.maximum(age, 0)
+
+
+def dataset_flattening(nu0: jax.Array, rho: jax.Array, ages: jax.Array) -> jax.Array:
+    """R^3-age's per-episode flattening ``nu_l = nu0 rho^(L-1-l)``: ``[..., C]``.
+
+    ``ages``: ``[C]`` from :func:`dataset_ages`. ``nu0`` and ``rho`` are
+    scalars or broadcast against ``ages`` (``[G, 1, 1]`` and ``[1, R, 1]``
+    give the whole ``[G, R, C]`` grid). ``rho = 1`` is R^3's common ``nu``;
+    ``nu0 = 0`` is NIW for every ``rho``.
+    """
+    rho = jnp.asarray(rho)
+    return nu0 * rho ** ages.astype(rho.dtype)
 
 
 def best_episodes(em_weights: jax.Array, use: jax.Array, n: jax.Array) -> jax.Array:
@@ -231,14 +280,27 @@ def r3_improver(config: R3Config) -> Improver:
     on-policy weights are all 1 so that ``nu`` does not matter. With
     ``hp.best_n = n > 0`` only the ``n`` episodes of largest ``R'(d)`` are
     used (per subsystem, :func:`best_episodes`): with ``nu = 0`` that is
-    RWR-best, PoWER's reuse heuristic. The learner has no state of its own.
+    RWR-best, PoWER's reuse heuristic.
+
+    R^3-age: the candidates are the ``G x R`` pairs ``(nu0, rho)`` of
+    ``hp.nu_grid x hp.age_grid``, each a per-episode flattening ``nu_l =
+    nu0 rho^(L-1-l)`` (:func:`dataset_flattening`); IWCV scores them all
+    and :func:`r3jax.core.iwcv.select_nu_and_rho` takes the argmax (ties:
+    smallest ``nu0``, then largest ``rho``). With ``age_grid`` all ones every
+    column is R^3's curve and the choice is R^3's. Fixed modes use
+    ``(hp.nu, hp.age_decay)``. The learner has no state of its own.
     """
 
-    def choose_and_fit(use, k, sigma, fold_ids, hp, sub):
-        """Choose ``nu`` and refit for one subsystem (``sub``: its ``[C]`` leaves)."""
+    def choose_and_fit(use, ages, k, sigma, fold_ids, hp, sub):
+        """Choose ``nu`` and refit for one subsystem (``sub``: its ``[C]`` leaves;
+        ``ages``: :func:`dataset_ages`)."""
         stats, returns, em_weights, log_p_behaviour = sub
         use = best_episodes(em_weights, use, hp.best_n)
         log_w = trajectory_log_likelihood(stats, k, sigma) - log_p_behaviour
+        candidates = dataset_flattening(
+            hp.nu_grid[:, None, None], hp.age_grid[None, :, None], ages
+        )
+        num_nu, num_rho, slots = candidates.shape
         scores = iwcv_scores_from_stats(
             stats,
             em_weights,
@@ -246,32 +308,41 @@ def r3_improver(config: R3Config) -> Improver:
             log_p_behaviour,
             log_w,
             fold_ids,
-            hp.nu_grid,
+            candidates.reshape(num_nu * num_rho, slots),
             num_folds=config.folds,
             normalizer=config.normalizer,
             mask=use,
             sigma_floor=hp.sigma_floor,
-        )
-        nu = jnp.where(hp.select_nu, select_nu(scores, hp.nu_grid), hp.nu)
+        ).reshape(num_nu, num_rho)
+        nu0, rho, column = select_nu_and_rho(scores, hp.nu_grid, hp.age_grid)
+        nu0 = jnp.where(hp.select_nu, nu0, hp.nu)
+        rho = jnp.where(hp.select_nu, rho, hp.age_decay)
+        nu = dataset_flattening(nu0, rho, ages)
         k_next, sigma_next = fit_from_stats(
             stats, em_weights, log_w, nu, use, hp.sigma_floor
         )
         ess = effective_sample_size(flattened_log_weights(log_w, nu), use)
         em_ess = effective_sample_size(log_em_weights(em_weights, log_w, nu), use)
-        return (k_next, sigma_next), R3Info(nu, scores, ess, em_ess)
+        info = R3Info(nu0, rho, scores[:, column], scores, ess, em_ess)
+        return (k_next, sigma_next), info
 
     def init(policy: GaussianPolicy, hp: Hyperparams):
         return ()
 
     def improve(key, buffer: Buffer, policy: GaussianPolicy, learner, hp):
+        if hp.age_grid.shape != (config.age_grid_size,):
+            raise ValueError(
+                f"hp.age_grid has shape {hp.age_grid.shape}; R3Config.age_grid_size "
+                f"is {config.age_grid_size}"
+            )
         use = jnp.where(hp.reuse, buffer.mask, newest_dataset(buffer))
         fold_ids = stratified_folds(key, buffer.dataset_id, config.folds)
         per_sub = _per_subsystem(
             (buffer.stats, buffer.returns, buffer.em_weights, buffer.log_p_behaviour)
         )
         (k_next, sigma_next), info = jax.vmap(
-            choose_and_fit, (None, 0, 0, None, None, 0)
-        )(use, policy.k, policy.sigma, fold_ids, hp, per_sub)
+            choose_and_fit, (None, None, 0, 0, None, None, 0)
+        )(use, dataset_ages(buffer), policy.k, policy.sigma, fold_ids, hp, per_sub)
         return GaussianPolicy(k_next, sigma_next), learner, info
 
     return Improver(init, improve)

@@ -1,11 +1,14 @@
-"""RWR-best: one improvement step against the float64 reference, degenerate
-buffers, the machinery (jit, vmap, keys) and learning on the plate."""
+"""RWR-best and R3-age: one improvement step against the float64 reference,
+degenerate buffers, the machinery (jit, vmap, keys) and learning on the plate."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from r3jax.core.iwcv import stratified_folds
 from r3jax.core.policy import GaussianPolicy
 from r3jax.core.returns import transform_returns
 from r3jax.core.stats import episode_stats
@@ -16,18 +19,47 @@ from r3jax.tasks.plate import Plate
 from tests import reference
 
 TASK = Plate()
+NU_GRID = (0.0, 0.3, 0.6, 1.0)
+AGE_GRID = (0.5, 0.75, 1.0)
+ONES = (1.0,) * len(AGE_GRID)
 #: The improver alone, on hand-made buffers of 4 datasets of M = 5 episodes.
-STEP = R3Config(task=TASK, iterations=4, episodes=5, folds=5, normalizer="pooled")
+STEP = R3Config(
+    task=TASK,
+    iterations=4,
+    episodes=5,
+    folds=5,
+    normalizer="pooled",
+    nu_grid_size=len(NU_GRID),
+    age_grid_size=len(AGE_GRID),
+)
 IMPROVE = r3_improver(STEP)
 FLOOR = 1e-3
+
+
+def hp(**kwargs):
+    """Hyperparams on the grids above; every scenario's age grid has R entries
+    (ones but R3-age's), as the runner builds them."""
+    return hyperparams(
+        TASK, **{"nu_grid": NU_GRID, "age_grid": ONES, "sigma_floor": FLOOR, **kwargs}
+    )
+
+
 #: Scenarios of the whole loop, as the runner builds them: one program.
 SCENARIOS = {
-    "NIW": hyperparams(TASK),
-    "R3": hyperparams(TASK, select_nu=True),
-    "RWR-best": hyperparams(TASK, best_n=5),
+    "NIW": hp(),
+    "R3": hp(select_nu=True),
+    "RWR-best": hp(best_n=5),
+    "R3-age": hp(select_nu=True, age_grid=AGE_GRID),
 }
 SMALL = R3Config(
-    task=TASK, iterations=3, episodes=5, steps=6, eval_episodes=8, normalizer="pooled"
+    task=TASK,
+    iterations=3,
+    episodes=5,
+    steps=6,
+    eval_episodes=8,
+    normalizer="pooled",
+    nu_grid_size=len(NU_GRID),
+    age_grid_size=len(AGE_GRID),
 )
 LOOP = make_r3(SMALL)
 
@@ -97,8 +129,8 @@ def test_best_episodes_keeps_the_largest_and_breaks_ties_to_the_latest():
 def test_rwr_best_step_matches_reference(x64, improve_jit, best_n):
     """The fit on the ``n`` best of 15 filled slots (11 of them: ties none)."""
     buffer, phi, actions, policy = fixed_buffer(seed=best_n)
-    hp = hyperparams(TASK, best_n=best_n, sigma_floor=FLOOR)
-    new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hp)
+    hparams = hp(best_n=best_n)
+    new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hparams)
     em, mask = np.asarray(buffer.em_weights[:, 0]), np.asarray(buffer.mask)
     chosen = reference.best_episodes(em, mask, best_n)
     k, sigma = reference.aiw_fit(phi, actions, em, np.zeros(20), 0.0, chosen)
@@ -111,11 +143,98 @@ def test_rwr_best_step_matches_reference(x64, improve_jit, best_n):
 def test_rwr_best_with_n_at_least_the_buffer_is_niw(x64, improve_jit):
     buffer, _, _, policy = fixed_buffer(seed=3)
     key = jax.random.key(1)
-    niw = improve_jit(key, buffer, policy, (), hyperparams(TASK))
+    niw = improve_jit(key, buffer, policy, (), hp())
     for n in (15, 20):
-        best = improve_jit(key, buffer, policy, (), hyperparams(TASK, best_n=n))
+        best = improve_jit(key, buffer, policy, (), hp(best_n=n))
         for a, b in zip(jax.tree.leaves(best), jax.tree.leaves(niw), strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+def _reference_log_w(buffer, phi, actions, policy):
+    """``log w(d)`` toward the current policy, by the per-step loop."""
+    k, sigma = np.asarray(policy.k[0]), float(policy.sigma[0])
+    log_p = [
+        reference.log_p_trajectory(phi[e], actions[e], k, sigma) for e in range(20)
+    ]
+    return np.asarray(log_p) - np.asarray(buffer.log_p_behaviour[:, 0])
+
+
+@pytest.mark.parametrize(("nu0", "rho"), [(0.6, 0.5), (1.0, 0.75), (0.3, 1.0)])
+def test_r3_age_fit_matches_reference(x64, improve_jit, nu0, rho):
+    """AIW with ``nu_l = nu0 rho^(L-1-l)`` on a full buffer of 4 datasets."""
+    buffer, phi, actions, policy = fixed_buffer(seed=11, filled=4)
+    new, _, info = improve_jit(
+        jax.random.key(0), buffer, policy, (), hp(nu=nu0, age_decay=rho)
+    )
+    mask = np.asarray(buffer.mask)
+    ages = reference.dataset_ages(np.asarray(buffer.dataset_id), mask)
+    assert ages == [2] * 5 + [1] * 5 + [0] * 10
+    nu = reference.age_flattening(nu0, rho, ages)
+    log_w = _reference_log_w(buffer, phi, actions, policy)
+    em = np.asarray(buffer.em_weights[:, 0])
+    k, sigma = reference.aiw_fit(phi, actions, em, log_w, nu, mask)
+    np.testing.assert_allclose(new.k[0], k, rtol=1e-6)
+    np.testing.assert_allclose(new.sigma[0], sigma, rtol=1e-6)
+    assert (float(info.nu[0]), float(info.rho[0])) == (nu0, rho)
+
+
+def test_r3_age_iwcv_grid_and_choice_match_reference(x64, improve_jit):
+    """The ``G x R`` IWCV grid on 3 filled datasets of 4, its argmax and the
+    refit at the chosen ``(nu0, rho)``, against plain loops."""
+    buffer, phi, actions, policy = fixed_buffer(seed=12, filled=3)
+    key = jax.random.key(6)
+    new, _, info = improve_jit(
+        key, buffer, policy, (), hp(select_nu=True, age_grid=AGE_GRID)
+    )
+    mask, ids = np.asarray(buffer.mask), np.asarray(buffer.dataset_id)
+    folds = np.asarray(stratified_folds(key, buffer.dataset_id, 5))
+    ages = reference.dataset_ages(ids, mask)
+    grid = [
+        reference.age_flattening(nu0, rho, ages) for nu0 in NU_GRID for rho in AGE_GRID
+    ]
+    log_w = _reference_log_w(buffer, phi, actions, policy)
+    em, returns = (np.asarray(x[:, 0]) for x in (buffer.em_weights, buffer.returns))
+    log_p = np.asarray(buffer.log_p_behaviour[:, 0])
+    scores = reference.iwcv_scores(
+        phi, actions, em, returns, log_p, log_w, folds, grid, 5, "pooled", mask
+    ).reshape(len(NU_GRID), len(AGE_GRID))
+    np.testing.assert_allclose(info.iwcv_age[0], scores, rtol=1e-6)
+    nu0, rho = reference.select_nu_and_rho(scores, NU_GRID, AGE_GRID)
+    assert (float(info.nu[0]), float(info.rho[0])) == (nu0, rho)
+    assert rho < 1.0, "choose a buffer whose argmax exercises rho < 1"
+    column = AGE_GRID.index(rho)
+    np.testing.assert_allclose(info.iwcv[0], scores[:, column], rtol=1e-6)
+    nu = reference.age_flattening(nu0, rho, ages)
+    k, sigma = reference.aiw_fit(phi, actions, em, log_w, nu, mask)
+    np.testing.assert_allclose(new.k[0], k, rtol=1e-6)
+    np.testing.assert_allclose(new.sigma[0], sigma, rtol=1e-6)
+
+
+def test_r3_age_with_a_grid_of_ones_is_r3(x64, improve_jit):
+    """``age_grid = [1, 1, 1]`` (how R3 runs beside R3-age) and R3's own
+    ``[1]`` give the same curve, choice and policy."""
+    buffer, _, _, policy = fixed_buffer(seed=13, filled=3)
+    key = jax.random.key(7)
+    alone = dataclasses.replace(STEP, age_grid_size=1)
+    r3 = jax.jit(r3_improver(alone).improve)(
+        key, buffer, policy, (), hp(select_nu=True, age_grid=(1.0,))
+    )
+    beside = improve_jit(key, buffer, policy, (), hp(select_nu=True))
+    np.testing.assert_array_equal(beside[2].nu, r3[2].nu)
+    np.testing.assert_array_equal(beside[2].rho, 1.0)
+    for a, b in zip(jax.tree.leaves(beside[0]), jax.tree.leaves(r3[0]), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-12)
+    np.testing.assert_allclose(beside[2].iwcv, r3[2].iwcv, rtol=1e-12)
+    for column in range(len(AGE_GRID)):
+        np.testing.assert_allclose(
+            beside[2].iwcv_age[..., column], r3[2].iwcv, rtol=1e-12
+        )
+
+
+def test_age_grid_size_is_checked_when_tracing(improve_jit):
+    buffer, _, _, policy = fixed_buffer(seed=14)
+    with pytest.raises(ValueError, match="age_grid_size"):
+        improve_jit(jax.random.key(0), buffer, policy, (), hp(age_grid=(1.0,)))
 
 
 DEGENERATE = ("zero EM weights", "one episode", "sigma at its floor")
@@ -136,10 +255,11 @@ def _degenerate(case):
 
 
 @pytest.mark.parametrize("case", DEGENERATE)
-@pytest.mark.parametrize("hp", [hyperparams(TASK, best_n=3)], ids=["RWR-best"])
-def test_degenerate_buffers_give_finite_policies(improve_jit, case, hp):
+@pytest.mark.parametrize("name", ["RWR-best", "R3-age"])
+def test_degenerate_buffers_give_finite_policies(improve_jit, case, name):
     buffer, policy = _degenerate(case)  # float32, where underflow bites
-    new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hp)
+    hparams = SCENARIOS[name]
+    new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hparams)
     for leaf in jax.tree.leaves((new, info)):
         assert np.all(np.isfinite(leaf)), case
     assert float(new.sigma[0]) >= FLOOR * (1 - 1e-6)
@@ -148,11 +268,11 @@ def test_degenerate_buffers_give_finite_policies(improve_jit, case, hp):
 def test_jit_matches_no_jit(improve_jit):
     buffer, _, _, policy = fixed_buffer(seed=7)
     key = jax.random.key(2)
-    for name in ("RWR-best",):
-        hp = SCENARIOS[name]
-        jitted = improve_jit(key, buffer, policy, (), hp)
+    for name in ("RWR-best", "R3-age"):
+        hparams = SCENARIOS[name]
+        jitted = improve_jit(key, buffer, policy, (), hparams)
         with jax.disable_jit():
-            eager = IMPROVE.improve(key, buffer, policy, (), hp)
+            eager = IMPROVE.improve(key, buffer, policy, (), hparams)
         for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
             np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5, err_msg=name)
 
@@ -170,14 +290,18 @@ def test_scenarios_vmap_together_like_a_python_loop(train_jit, train_scenarios):
                 np.testing.assert_allclose(a[s, t], b, rtol=1e-5, atol=1e-6)
 
 
-def test_same_key_same_result(train_jit):
-    hp = SCENARIOS["RWR-best"]
-    a = train_jit(jax.random.key(4), hp)[1]
-    b = train_jit(jax.random.key(4), hp)[1]
-    c = train_jit(jax.random.key(5), hp)[1]
+@pytest.mark.parametrize("name", ["RWR-best", "R3-age"])
+def test_same_key_same_result(train_jit, name):
+    a = train_jit(jax.random.key(4), SCENARIOS[name])[1]
+    b = train_jit(jax.random.key(4), SCENARIOS[name])[1]
+    c = train_jit(jax.random.key(5), SCENARIOS[name])[1]
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
     assert not np.array_equal(a.expected_return, c.expected_return)
+
+
+def test_rwr_best_leaves_niw_once_the_buffer_exceeds_n(train_jit):
+    a = train_jit(jax.random.key(4), SCENARIOS["RWR-best"])[1]
     # The selection reads R', so RWR-best departs from NIW once the buffer
     # holds more than n = 5 episodes, and not before.
     niw = train_jit(jax.random.key(4), SCENARIOS["NIW"])[1]
@@ -186,21 +310,54 @@ def test_same_key_same_result(train_jit):
     np.testing.assert_allclose(a.info.ess, 5.0, rtol=1e-5)
 
 
-def test_rwr_best_learns_on_the_plate():
-    """Ten iterations of RWR-best (n = 10) must gain clearly over theta_1.
-
-    Measured (seed 42, 8 trials, M = 5): the mean J rises by 0.37 (s.e. 0.04)
-    and every trial gains; over seeds 7, 1, 2 the gain is 0.29, 0.39, 0.26.
-    NIW gains 0.20 here, and an inverted selection (the n *worst* episodes)
-    loses 0.05 to 0.39.
-    """
+@pytest.fixture(scope="module")
+def plate_gains():
+    """``{scenario: [T] gain}``: mean J over the last 3 of 10 iterations minus
+    J(theta_1), 8 trials (seed 42, M = 5), both new scenarios in one program."""
     config = R3Config(
-        task=TASK, iterations=10, episodes=5, eval_episodes=100, normalizer="pooled"
+        task=TASK,
+        iterations=10,
+        episodes=5,
+        eval_episodes=100,
+        normalizer="pooled",
+        age_grid_size=len(AGE_GRID),
     )
-    train = jax.jit(jax.vmap(make_r3(config).train, (0, None)))
+    names = ("RWR-best", "R3-age")
+    hparams = stack(
+        [
+            hyperparams(TASK, best_n=10, age_grid=ONES),
+            hyperparams(TASK, select_nu=True, age_grid=AGE_GRID),
+        ]
+    )
+    train = jax.jit(jax.vmap(jax.vmap(make_r3(config).train, (0, None)), (None, 0)))
     keys = jax.random.split(jax.random.key(42), 8)
-    hp = hyperparams(TASK, best_n=10)
-    returns = np.asarray(train(keys, hp)[1].expected_return[..., 0])  # [T, L]
-    gain = returns[:, -3:].mean(axis=1) - returns[:, 0]
+    returns = np.asarray(train(keys, hparams)[1].expected_return[..., 0])  # [S, T, L]
+    gains = returns[..., -3:].mean(axis=-1) - returns[..., 0]
+    return dict(zip(names, gains, strict=True))
+
+
+def test_rwr_best_learns_on_the_plate(plate_gains):
+    """RWR-best (n = 10) must gain clearly over theta_1.
+
+    Measured: the mean gain is 0.37 (s.e. 0.04) and every trial gains; over
+    seeds 7, 1, 2 it is 0.29, 0.39, 0.26. NIW gains 0.20 here; an inverted
+    selection (the n *worst* episodes) loses 0.05 to 0.39 over those seeds,
+    and uniform EM weights (R' ignored) lose 0.10.
+    """
+    gain = plate_gains["RWR-best"]
     assert gain.mean() > 0.2, f"mean gain {gain.mean():.3f}"
+    assert (gain > 0).mean() >= 0.75
+
+
+def test_r3_age_learns_on_the_plate(plate_gains):
+    """R3-age (rho in {0.5, 0.75, 1}) must gain clearly over theta_1.
+
+    Measured: the mean gain is 0.24 (s.e. 0.08), 7 of 8 trials gain, as R3's
+    0.24 (R3-age's mean chosen rho is 0.94); over seeds 7, 1, 2 it is 0.28,
+    0.34, 0.05. Uniform EM weights (R' ignored) give -0.04, half the trials
+    losing. (On the plate, IWCV's argmin instead of its argmax still gains
+    0.21: the reference tests, not this one, pin the selection down.)
+    """
+    gain = plate_gains["R3-age"]
+    assert gain.mean() > 0.1, f"mean gain {gain.mean():.3f}"
     assert (gain > 0).mean() >= 0.75

@@ -199,7 +199,7 @@ class R3Info(NamedTuple):
     """What the R^3 improver reports on each update ``theta_L -> theta_{L+1}``."""
 
     nu: jax.Array  # [A] flattening parameter used for theta_{L+1} (R3-age: nu0)
-    rho: jax.Array  # [A] R3-age's decay across datasets; 1 in the other modes
+    rho: jax.Array  # [A] R3-age's decay across datasets (1 for R3, NIW, IW, ...)
     iwcv: jax.Array  # [A, G] IWCV curve over nu_grid at the argmax rho (every mode)
     iwcv_age: jax.Array  # [A, G, R] IWCV scores over nu_grid x age_grid
     ess: jax.Array  # [A] effective sample size of the flattened weights w^nu

@@ -11,7 +11,8 @@ A config names its experiment *kind* and its *task* separately:
   a fixed target policy ``theta_L`` and one dataset ``D^{L-1}`` from a
   perturbed policy ``theta_{L-1}``;
 * ``kind: iterated`` (:class:`IteratedConfig`; Figs. 6 and 9): whole learning
-  runs in several scenarios (NIW, IW, R3, RWR, AIW, or any ``nu=<value>``);
+  runs in several scenarios (NIW, IW, R3, RWR, AIW, RWR-best, R3-age, or any
+  ``nu=<value>``);
 * ``task: plate | wam | package.module:Name`` (:mod:`r3jax.tasks`), with
   ``task_params:`` overriding the task's parameters by field name.
 
@@ -121,7 +122,7 @@ class OneStepConfig(BaseConfig):
 
 
 #: The scenarios of ``kind: iterated`` with a fixed meaning.
-FIXED_SCENARIOS = ("NIW", "IW", "R3", "RWR", "AIW")
+FIXED_SCENARIOS = ("NIW", "IW", "R3", "RWR", "AIW", "RWR-best", "R3-age")
 
 
 @dataclass(frozen=True)
@@ -134,8 +135,18 @@ class IteratedConfig(BaseConfig):
       scenarios: ``NIW`` (nu = 0), ``IW`` (nu = 1), ``R3`` (nu by IWCV),
         ``RWR`` (plain RWR on the newest dataset only: no sample reuse),
         ``AIW`` (the fixed ``nu`` of the ``nu`` key, so that a sweep can vary
-        it), or ``nu=<value>`` for any other fixed flattening.
+        it), ``RWR-best`` (RWR on the ``best_n`` buffered episodes of largest
+        return: PoWER's reuse heuristic), ``R3-age`` (a flattening per
+        dataset, ``nu_l = nu0 rho^(L-1-l)``, with ``(nu0, rho)`` by IWCV over
+        ``nu_grid x age_decay_grid``; docs/design.md, D19), or
+        ``nu=<value>`` for any other fixed flattening.
       nu: the flattening parameter of the ``AIW`` scenario.
+      best_n: the ``n`` of ``RWR-best``, in ``[1, iterations * M]`` (the
+        buffer's capacity, for the smallest ``M``) when that scenario runs.
+      age_decay_grid: IWCV candidates for ``R3-age``'s decay ``rho``, each in
+        (0, 1]; 1 gives every dataset the same ``nu``, as R3. While R3-age
+        runs, every scenario's IWCV scores the whole grid (``len`` times the
+        work of R3's).
       init_k: the initial gains are ``k ~ U[init_k[0], init_k[1]]`` elementwise
         (the paper's Sec. 4 draws U[0, 0.1]; Sec. 3.3 does not say, and we
         use the same range for the plate).
@@ -147,6 +158,8 @@ class IteratedConfig(BaseConfig):
     iterations: int = 30
     scenarios: tuple[str, ...] = ("NIW", "IW", "R3")
     nu: float = 0.5
+    best_n: int = 5
+    age_decay_grid: tuple[float, ...] = (0.5, 0.75, 1.0)
     init_k: tuple[float, ...] = (0.0, 0.1)
     init_sigma: float = 0.2
     chunk: int = 0
@@ -157,12 +170,21 @@ KINDS = tuple(CONFIG_CLASSES)
 
 
 def scenario_nu(name: str, config: IteratedConfig | None = None) -> float | None:
-    """The fixed ``nu`` of a scenario name, or ``None`` for IWCV (``R3``).
+    """The fixed ``nu`` of a scenario name, or ``None`` for IWCV (``R3``,
+    ``R3-age``).
 
     ``RWR`` fits on-policy data only, where every ``nu`` gives the same fit;
-    it reports 0. ``AIW`` takes ``config.nu``.
+    it reports 0. ``RWR-best`` ignores the importance weights (0). ``AIW``
+    takes ``config.nu``.
     """
-    fixed = {"NIW": 0.0, "IW": 1.0, "R3": None, "RWR": 0.0}
+    fixed = {
+        "NIW": 0.0,
+        "IW": 1.0,
+        "R3": None,
+        "RWR": 0.0,
+        "RWR-best": 0.0,
+        "R3-age": None,
+    }
     if name in fixed:
         return fixed[name]
     if name == "AIW":
@@ -291,6 +313,22 @@ def _validate(config: BaseConfig, source: str) -> None:
             fail("init_sigma", f"must be positive, got {config.init_sigma}")
         if not 0.0 <= config.nu <= 1.0:
             fail("nu", f"must lie in [0, 1], got {config.nu}")
+        capacity = config.iterations * min(config.episodes)
+        if config.best_n < 1 or (
+            "RWR-best" in config.scenarios and config.best_n > capacity
+        ):
+            fail(
+                "best_n",
+                f"must lie in [1, iterations * M = {capacity}] (the buffer's "
+                f"capacity), got {config.best_n}",
+            )
+        if not config.age_decay_grid or any(
+            not 0.0 < rho <= 1.0 for rho in config.age_decay_grid
+        ):
+            fail(
+                "age_decay_grid",
+                f"every rho must lie in (0, 1], got {list(config.age_decay_grid)}",
+            )
         if config.chunk < 0:
             fail("chunk", f"must be 0 or a positive integer, got {config.chunk}")
 

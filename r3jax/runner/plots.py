@@ -26,6 +26,12 @@ STYLE = {
     "R3": dict(color="tab:green", marker="^", label=r"$\nu$ by IWCV (R$^3$)"),
     "RWR": dict(color="tab:gray", marker="x", label="RWR (no reuse)"),
     "AIW": dict(color="tab:purple", marker="d", label=r"AIW (fixed $\nu$)"),
+    "RWR-best": dict(color="tab:brown", marker="v", label="RWR-best (n best episodes)"),
+    "R3-age": dict(
+        color="tab:olive",
+        marker=">",
+        label=r"$\nu_l=\nu_0\rho^{L-1-l}$ by IWCV (R$^3$-age)",
+    ),
     "AIW+IWCV": dict(color="tab:green", marker="^", label=r"AIW+IWCV"),
 }
 

@@ -43,7 +43,7 @@ from r3jax.runner.config import (
 #: The traced keys of each kind's config that a sweep may vary.
 TRACED = {
     OneStepConfig: ("target_k", "target_sigma", "perturbation", "gamma", "sigma_floor"),
-    IteratedConfig: ("init_sigma", "init_k", "gamma", "sigma_floor", "nu"),
+    IteratedConfig: ("init_sigma", "init_k", "gamma", "sigma_floor", "nu", "best_n"),
 }
 #: Keys that change shapes or loop lengths: each value is its own program.
 SHAPE_KEYS = (
@@ -54,6 +54,7 @@ SHAPE_KEYS = (
     "trials",
     "eval_episodes",
     "nu_grid",
+    "age_decay_grid",
 )
 TASK_PREFIX = "task_params."
 

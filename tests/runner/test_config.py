@@ -69,6 +69,34 @@ BAD = {
         "iterations",
         "unknown key",
     ),
+    "unknown new scenario": (
+        "kind: iterated\nscenarios: [R3, RWR-worst]\n",
+        "scenarios",
+        "unknown scenario",
+    ),
+    "best_n zero": ("kind: iterated\nbest_n: 0\n", "best_n", "[1, iterations * M"),
+    "best_n above capacity": (
+        "kind: iterated\niterations: 2\nepisodes: [5, 10]\n"
+        "scenarios: [NIW, RWR-best]\nbest_n: 11\n",
+        "best_n",
+        "= 10]",
+    ),
+    "best_n not an integer": ("kind: iterated\nbest_n: 2.5\n", "best_n", "integer"),
+    "age decay zero": (
+        "kind: iterated\nage_decay_grid: [0.0, 1.0]\n",
+        "age_decay_grid",
+        "(0, 1]",
+    ),
+    "age decay above 1": (
+        "kind: iterated\nage_decay_grid: [0.5, 1.5]\n",
+        "age_decay_grid",
+        "(0, 1]",
+    ),
+    "age decay empty": (
+        "kind: iterated\nage_decay_grid: []\n",
+        "age_decay_grid",
+        "(0, 1]",
+    ),
     "unknown normaliser": (
         "kind: iterated\nnormalizer: median\n",
         "normalizer",
@@ -135,3 +163,15 @@ def test_bad_set(tmp_path, override, message):
     path = _write(tmp_path, "kind: iterated\n")
     with pytest.raises(ConfigError, match=message):
         load(path, (override,))
+
+
+def test_new_scenarios_and_their_keys_load(tmp_path):
+    text = (
+        "kind: iterated\niterations: 2\nepisodes: [5]\nbest_n: 10\n"
+        "scenarios: [NIW, R3, RWR-best, R3-age]\nage_decay_grid: [0.25, 1]\n"
+    )
+    config = load(_write(tmp_path, text))
+    assert config.scenarios == ("NIW", "R3", "RWR-best", "R3-age")
+    assert config.best_n == 10 and config.age_decay_grid == (0.25, 1.0)
+    # best_n beyond the capacity matters only when RWR-best runs.
+    load(_write(tmp_path, "kind: iterated\niterations: 1\nepisodes: [5]\nbest_n: 9\n"))

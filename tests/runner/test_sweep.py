@@ -65,6 +65,19 @@ BAD = {
         "sweep: {init_sigma: [0.1], gamma: [0.9, 0.95]}\n",
         "equal length",
     ),
+    "best_n outside the capacity": (
+        "kind: iterated\niterations: 2\nepisodes: [5]\nscenarios: [RWR-best]\n"
+        "sweep: {best_n: [5, 11]}\n",
+        "value 11",
+    ),
+    "best_n not an integer": (
+        "kind: iterated\nsweep: {best_n: [5, 7.5]}\n",
+        "integer",
+    ),
+    "age decay grid": (
+        "kind: iterated\nsweep: {age_decay_grid: [[0.5, 1.0]]}\n",
+        "shapes",
+    ),
     "too many points": (
         "kind: iterated\nmax_sweep_points: 3\nsweep: {init_sigma: [0.1, 0.2], "
         "gamma: [0.9, 0.95]}\n",
@@ -117,3 +130,12 @@ def test_a_group_of_unequal_lists_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="equal length") as error:
         sweep_points(config, "x.yaml")
     assert error.value.key == "sweep.width"
+
+
+def test_best_n_sweeps_as_an_integer(tmp_path):
+    config = _load(
+        tmp_path,
+        "kind: iterated\nscenarios: [RWR-best]\nsweep: {best_n: [3, 10]}\n",
+    )
+    assert sweep_points(config) == ({"best_n": 3}, {"best_n": 10})
+    assert point_config(config, {"best_n": 10}).best_n == 10

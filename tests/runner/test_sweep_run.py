@@ -138,3 +138,32 @@ def test_a_user_task_by_import_path_runs_through_the_runner(tmp_path):
     assert np.all(arrays["M5/eval_steps"] <= 20)
     for value in arrays.values():
         assert np.all(np.isfinite(value))
+
+
+def test_rwr_best_and_r3_age_run_beside_r3_with_best_n_swept(tmp_path):
+    text = (
+        "experiment: variants\nkind: iterated\ntrials: 2\nepisodes: [5]\nsteps: 5\n"
+        "iterations: 3\neval_episodes: 4\nnu_grid: [0.0, 0.5, 1.0]\n"
+        "scenarios: [R3, RWR-best, R3-age]\nage_decay_grid: [0.5, 1.0]\n"
+        "sweep: {best_n: [2, 15]}\n"
+    )
+    summary, arrays, out = _run(text, tmp_path, "variants", cache="none")
+    assert arrays["M5/iwcv_age"].shape == (2, 3, 2, 3, 1, 3, 2)  # [P,S,T,L,A,G,R]
+    rho, nu, ess = arrays["M5/rho"], arrays["M5/nu"], arrays["M5/ess"]
+    np.testing.assert_array_equal(rho[:, :2], 1.0)  # R3 and RWR-best
+    assert set(np.unique(rho[:, 2])) <= {0.5, 1.0}
+    np.testing.assert_array_equal(nu[:, 1], 0.0)
+    # RWR-best fits its n best of the 5, 10, 15 buffered episodes (all if n = 15).
+    np.testing.assert_allclose(ess[0, 1, :, :, 0], 2.0, rtol=1e-5)
+    np.testing.assert_allclose(ess[1, 1, :, :, 0], [[5, 10, 15]] * 2, rtol=1e-5)
+    # best_n reaches RWR-best alone: the other scenarios are the same at both points.
+    for name in ("expected_return", "nu", "rho", "iwcv_age"):
+        np.testing.assert_array_equal(
+            arrays[f"M5/{name}"][0, [0, 2]], arrays[f"M5/{name}"][1, [0, 2]]
+        )
+    assert len(summary["rho_chosen_by_scenario"]["5"]["R3-age"]) == 2
+    assert set(summary["rho_chosen_by_scenario"]["5"]) == {"R3", "R3-age"}
+    with open(out / "curves.csv") as handle:
+        row = next(csv.DictReader(handle))
+    assert row["scenario"] == "R3" and row["rho_0"] == "1.0"
+    assert (out / "variants_M5.png").read_bytes().startswith(PNG_MAGIC)

@@ -4,12 +4,14 @@ Every scenario of a trial shares the trial's key, so it starts from the same
 initial policy and sees the same initial states and noise; so does every
 sweep point. The scenarios are :data:`r3jax.runner.config.FIXED_SCENARIOS`
 or ``nu=<value>``: all are the R^3 improver (:mod:`r3jax.learn.r3`) with
-different traced hyper-parameters, so they vmap together in one program.
+different traced hyper-parameters, so they vmap together in one program
+(RWR-best is the improver's ``best_n``, R3-age its ``age_grid``).
 
 Per cell the arrays are ``[P, S, T, L, ...]`` (sweep points, scenarios,
 trials, iterations; no ``P`` axis without a sweep): the loop's
 :class:`r3jax.learn.loop.Metrics`, flattened (``expected_return: [..., A]``,
-``nu``, ``iwcv``, ``k``, ``sigma``, ``eval_steps``, ...), and
+``nu``, ``rho``, ``iwcv``, ``iwcv_age``, ``k``, ``sigma``, ``eval_steps``,
+...), and
 ``final_k``, ``final_sigma`` (``[P, S, T, A, ...]``), the policy after the
 last update.
 """
@@ -45,8 +47,18 @@ def check(config: IteratedConfig, task, source: str) -> None:
     """Any task fits the iterated protocol."""
 
 
+def age_grid_size(config: IteratedConfig) -> int:
+    """``R``: R3-age's decays, or 1 (R^3's ``rho = 1``) when it does not run."""
+    return len(config.age_decay_grid) if "R3-age" in config.scenarios else 1
+
+
 def scenario_hyperparams(config: IteratedConfig, task, task_params) -> Hyperparams:
-    """The scenarios' :class:`Hyperparams`, stacked along a leading axis."""
+    """The scenarios' :class:`Hyperparams`, stacked along a leading axis.
+
+    Every scenario's ``age_grid`` has :func:`age_grid_size` entries: R3-age's
+    are ``age_decay_grid``, the others' all 1, so that R3 stays R3.
+    """
+    ones = (1.0,) * age_grid_size(config)
     stacked = []
     for name in config.scenarios:
         nu = scenario_nu(name, config)
@@ -56,6 +68,7 @@ def scenario_hyperparams(config: IteratedConfig, task, task_params) -> Hyperpara
                 nu=0.0 if nu is None else nu,
                 select_nu=nu is None,
                 nu_grid=config.nu_grid,
+                age_grid=config.age_decay_grid if name == "R3-age" else ones,
                 gamma=config.gamma,
                 sigma_floor=config.sigma_floor,
                 init_k_low=config.init_k[0],
@@ -63,6 +76,7 @@ def scenario_hyperparams(config: IteratedConfig, task, task_params) -> Hyperpara
                 init_sigma=config.init_sigma,
                 task_params=task_params,
                 reuse=name != "RWR",
+                best_n=config.best_n if name == "RWR-best" else 0,
             )
         )
     return stack(stacked)
@@ -79,6 +93,7 @@ def r3_config(config: IteratedConfig, task, episodes: int) -> R3Config:
         normalizer=config.normalizer,
         eval_episodes=config.eval_episodes,
         nu_grid_size=len(config.nu_grid),
+        age_grid_size=age_grid_size(config),
     )
 
 
@@ -165,6 +180,7 @@ def summarise_point(config, cells: dict[str, dict], task) -> dict:
     """The summary of one sweep point: every scenario's curves, per ``M``."""
     subsystems = subsystem_names(task)
     keys = ["return", "return_se", "nu_chosen_by_scenario", "eval_steps"]
+    keys += ["rho_chosen_by_scenario"]
     keys += ["eval_completed", "sigma"]
     keys += [f"return_{name}" for name in subsystems] if len(subsystems) > 1 else []
     out: dict[str, Any] = {key: {} for key in keys}
@@ -192,6 +208,9 @@ def summarise_point(config, cells: dict[str, dict], task) -> dict:
                 # [L] mean over trials and subsystems.
                 per_m["nu_chosen_by_scenario"][scenario] = (
                     arrays["nu"][s].mean(axis=(0, 2)).tolist()
+                )
+                per_m["rho_chosen_by_scenario"][scenario] = (
+                    arrays["rho"][s].mean(axis=(0, 2)).tolist()
                 )
         for key in keys:
             out[key][str(m)] = per_m[key]
@@ -245,7 +264,8 @@ def csv_rows(config, arrays_point: dict, m: int) -> tuple[list[str], list[list]]
     iteration, with per-subsystem columns ``<name>_<a>``."""
     returns = arrays_point["expected_return"]  # [S, T, L, A]
     num_s, num_t, num_l, num_a = returns.shape
-    per_sub = ("expected_return", "sample_return", "nu", "sigma", "ess", "em_ess")
+    per_sub = ("expected_return", "sample_return", "nu", "rho", "sigma", "ess")
+    per_sub += ("em_ess",)
     scalar = ("expected_return_se", "eval_steps", "eval_completed")
     columns = ["scenario", "trial", "iteration", "expected_return_total"]
     columns += [f"{name}_{a}" for name in per_sub for a in range(num_a)]

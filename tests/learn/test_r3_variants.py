@@ -9,14 +9,11 @@ import numpy as np
 import pytest
 
 from r3jax.core.iwcv import stratified_folds
-from r3jax.core.policy import GaussianPolicy
-from r3jax.core.returns import transform_returns
-from r3jax.core.stats import episode_stats
-from r3jax.learn.buffer import Buffer
 from r3jax.learn.r3 import R3Config, best_episodes, hyperparams, make_r3, r3_improver
 from r3jax.runner.experiments import stack
 from r3jax.tasks.plate import Plate
 from tests import reference
+from tests.conftest import fixed_buffer
 
 TASK = Plate()
 NU_GRID = (0.0, 0.3, 0.6, 1.0)
@@ -62,40 +59,6 @@ SMALL = R3Config(
     age_grid_size=len(AGE_GRID),
 )
 LOOP = make_r3(SMALL)
-
-
-def fixed_buffer(seed, filled=3, datasets=4, m=5, steps=6, sigma=0.3):
-    """A buffer of ``datasets * m`` slots, the first ``filled`` datasets full.
-
-    Dataset ``l`` is drawn by its own policy ``k_l = k_0 + 0.1 l``: returns the
-    buffer, the raw ``phi [C, N, 2]`` and ``actions [C, N]`` of its one
-    subsystem, and a current policy near the newest behaviour policy.
-    """
-    rng = np.random.default_rng(seed)
-    c = datasets * m
-    dataset_id = np.arange(c) // m
-    k_behaviour = np.array([-0.3, -0.2]) + 0.1 * dataset_id[:, None]
-    phi = rng.normal(size=(c, steps, 2))
-    actions = np.einsum("enb,eb->en", phi, k_behaviour)
-    actions += sigma * rng.normal(size=(c, steps))
-    returns = -rng.uniform(0.5, 2.0, size=c)
-    log_p = [
-        reference.log_p_trajectory(phi[e], actions[e], k_behaviour[e], sigma)
-        for e in range(c)
-    ]
-    stats = episode_stats(jnp.asarray(phi), jnp.asarray(actions))
-    sub = lambda x: jnp.asarray(x)[:, None]  # noqa: E731  one subsystem: [C, 1, ...]
-    buffer = Buffer(
-        stats=jax.tree.map(sub, stats),
-        returns=sub(returns),
-        em_weights=sub(transform_returns(jnp.asarray(returns))),
-        log_p_behaviour=sub(np.asarray(log_p)),
-        dataset_id=jnp.asarray(dataset_id, jnp.int32),
-        mask=jnp.asarray(dataset_id < filled),
-    )
-    k_now = np.array([-0.3, -0.2]) + 0.1 * (filled - 1) + 0.05
-    policy = GaussianPolicy(jnp.asarray(k_now)[None], jnp.full((1,), 0.8 * sigma))
-    return buffer, phi, actions, policy
 
 
 @pytest.fixture(scope="module")

@@ -4,12 +4,14 @@ What research code needs to write its own improver, from per-episode
 sufficient statistics (:class:`EpisodeStats`): the AIW fit of Eq. (7)
 (:func:`fit_from_stats`), the IWCV curve of Sec. 3.2
 (:func:`iwcv_scores_from_stats`) and its argmax (:func:`select_nu`, or
-:func:`select_nu_and_rho` over R^3-age's grid), the
+:func:`select_nu_and_rho` over R^3-age's grid), the IWCV score of any
+learner's held-out policies (:func:`held_out_score`), the
 trajectory log-likelihoods behind every importance weight, and Eq. (9).
 """
 
 from r3jax.core.aiw import aiw_fit, effective_sample_size, fit_from_stats
 from r3jax.core.iwcv import (
+    held_out_score,
     iwcv_scores,
     iwcv_scores_from_stats,
     select_nu,
@@ -34,6 +36,7 @@ __all__ = [
     "effective_sample_size",
     "episode_stats",
     "fit_from_stats",
+    "held_out_score",
     "iwcv_scores",
     "iwcv_scores_from_stats",
     "linear_features",

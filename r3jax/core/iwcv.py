@@ -160,6 +160,36 @@ def _score(log_w, returns, in_fold, mask, normalizer):
     return jnp.where(used_count > 0, mean, 0.0)
 
 
+def held_out_score(
+    log_w: jax.Array,
+    returns: jax.Array,
+    fold_ids: jax.Array,
+    num_folds: int,
+    normalizer: str = "stable",
+    mask: jax.Array | None = None,
+) -> jax.Array:
+    """One IWCV score ``[]`` from validation log-weights, for any learner.
+
+    Args:
+      log_w: ``[E]`` ``log P(d; theta_k) - log P(d; theta_l)``, where
+        ``theta_k`` is the policy learned *without* the fold ``k`` that holds
+        ``d`` (D1), and ``theta_l`` the policy that drew ``d``.
+      returns: ``[E]`` untransformed returns ``R(d)`` (D3).
+      fold_ids: ``[E]`` ints in ``[0, K)``; num_folds: ``K`` (static).
+      normalizer: ``"stable"``, ``"ordinary"`` or ``"pooled"`` (module doc).
+      mask: optional ``[E]`` booleans switching episodes off.
+
+    :func:`iwcv_scores_from_stats` is this for AIW's held-out fits; a policy
+    gradient learner (:mod:`r3jax.learn.pg`) scores its held-out steps so.
+    """
+    if normalizer not in NORMALIZERS:
+        raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {normalizer!r}")
+    if mask is None:
+        mask = jnp.ones(returns.shape, bool)
+    in_fold = mask[:, None] & (fold_ids[:, None] == jnp.arange(num_folds))
+    return _score(log_w, returns, in_fold, mask, normalizer)
+
+
 @partial(jax.jit, static_argnames=("num_folds", "normalizer"))
 def iwcv_scores_from_stats(
     stats: EpisodeStats,

@@ -164,3 +164,68 @@ def select_nu_and_rho(scores, nu_grid, rho_grid):
     ]
     nu0, minus_rho = min(tied)
     return nu0, -minus_rho
+
+
+def grad_log_p_trajectory(phi_e, a_e, k, sigma):
+    """Per-step sums of REINFORCE's scores for one episode: ``(d/dk, d/dlog
+    sigma)`` of ``log prod_n pi(a_n | s_n)``, from Eq. (4)."""
+    grad_k = np.zeros(len(k))
+    grad_log_sigma = 0.0
+    for n in range(len(a_e)):
+        residual = a_e[n] - sum(k[i] * phi_e[n][i] for i in range(len(k)))
+        for i in range(len(k)):
+            grad_k[i] += residual * phi_e[n][i] / sigma**2
+        grad_log_sigma += residual**2 / sigma**2 - 1.0
+    return grad_k, grad_log_sigma
+
+
+def policy_gradient(phi, actions, returns, log_w, nu, k, sigma, mask):
+    """``g = sum_d c_d (R(d) - b) grad log P(d)``, ``c = w^nu / sum w^nu``,
+    ``b = sum_d c_d R(d)``: the gradient in ``(k, log sigma)``."""
+    used = [e for e in range(len(returns)) if mask[e]]
+    if not used:
+        return np.zeros(len(k)), 0.0
+    top = max(nu * log_w[e] for e in used)
+    v = {e: math.exp(nu * log_w[e] - top) for e in used}
+    total = sum(v.values())
+    baseline = sum(v[e] * returns[e] for e in used) / total
+    grad_k, grad_log_sigma = np.zeros(len(k)), 0.0
+    for e in used:
+        gk, gs = grad_log_p_trajectory(phi[e], actions[e], k, sigma)
+        weight = v[e] / total * (returns[e] - baseline)
+        grad_k += weight * gk
+        grad_log_sigma += weight * gs
+    return grad_k, grad_log_sigma
+
+
+def sgd_step(k, sigma, gradient, learning_rate, sigma_floor):
+    """Gradient ascent in ``(k, log sigma)``; ``sigma`` floored."""
+    grad_k, grad_log_sigma = gradient
+    k_new = np.asarray(k) + learning_rate * grad_k
+    sigma_new = math.exp(math.log(sigma) + learning_rate * grad_log_sigma)
+    return k_new, max(sigma_new, sigma_floor)
+
+
+def pg_iwcv_scores(
+    phi, actions, returns, log_p_behaviour, log_w, fold_ids, nu_grid, k, sigma,
+    num_folds, learning_rate, sigma_floor, mask,
+):  # fmt: skip
+    """AIW-PG's pooled K-fold IWCV: for each ``nu`` and fold, the SGD step
+    from the other folds' gradient, scored on the fold with its own weight."""
+    scores = []
+    for nu in nu_grid:
+        numerator = denominator = 0.0
+        for fold in range(num_folds):
+            train = [mask[e] and fold_ids[e] != fold for e in range(len(returns))]
+            gradient = policy_gradient(
+                phi, actions, returns, log_w, nu, k, sigma, train
+            )
+            k_f, sigma_f = sgd_step(k, sigma, gradient, learning_rate, sigma_floor)
+            for e in range(len(returns)):
+                if mask[e] and fold_ids[e] == fold:
+                    log_p = log_p_trajectory(phi[e], actions[e], k_f, sigma_f)
+                    w = math.exp(log_p - log_p_behaviour[e])
+                    numerator += returns[e] * w
+                    denominator += w
+        scores.append(numerator / denominator)
+    return np.array(scores)

@@ -4,6 +4,10 @@
 Carlo evaluation are shared); :func:`r3_improver` is R^3's (AIW + IWCV, and
 plain RWR with ``reuse`` off), and :func:`make_r3` / :func:`make_train` build
 its loop. See :mod:`r3jax.learn.loop` for how to write an improver.
+
+:mod:`r3jax.learn.pg` is an improver with an optax state, PG and AIW-PG
+(REINFORCE from sufficient statistics, ``nu`` by IWCV); import it by name,
+since it loads optax.
 """
 
 from r3jax.learn.buffer import Buffer

@@ -1,0 +1,278 @@
+"""Action-based policy gradients with sample reuse: PG and AIW-PG.
+
+The paper's conclusion (Sec. 5) proposes its adaptive importance weights for
+policy-gradient methods too. This is the plainest such learner: REINFORCE on
+the same linear Gaussian policy (Eq. (4)), buffer and K-fold IWCV as R^3,
+written as an :class:`r3jax.learn.loop.Improver` whose learner state is an
+optax optimiser state.
+
+Per episode, the score of the trajectory likelihood comes from the
+sufficient statistics (:mod:`r3jax.core.stats`),
+
+    grad_k     log P(d; theta) = (cross_d - gram_d k) / sigma^2,
+    grad_sigma log P(d; theta) = (rss_d(k) - N_d sigma^2) / sigma^3,
+
+and the step is taken in ``(k, log sigma)``, so that ``sigma`` stays
+positive: ``grad_{log sigma} = sigma grad_sigma = rss_d(k) / sigma^2 - N_d``.
+The new ``sigma`` is floored at ``sigma_floor`` (docs/design.md, D7).
+
+The gradient of ``J`` at ``theta_L`` from buffered episodes drawn by
+``theta_l`` uses the flattened importance weights of Sec. 3.1,
+self-normalised, and the weighted mean return as a baseline:
+
+    c_d = w(d)^nu / sum_e w(e)^nu,    b = sum_d c_d R(d),
+    g(nu) = sum_d c_d (R(d) - b) grad log P(d; theta_L),
+
+with ``R(d)`` the untransformed return (the objective; D3). One optimiser
+step ascends ``g``. Self-normalising makes the step independent of a common
+scale of the weights (as Eq. (7) is; D5), at the price of an ``O(1/n)`` bias.
+
+* ``PG``: ``hp.reuse`` false, ``D^L`` alone: REINFORCE without reuse (all
+  weights 1).
+* ``AIW-PG``: the whole buffer, ``nu`` fixed, or chosen by K-fold IWCV
+  (``hp.select_nu``): for each ``nu`` and fold ``k``, the step from the other
+  folds' gradient (taken from the same optimiser state) gives
+  ``theta_{L+1,k}(nu)``, scored on fold ``k`` by
+  :func:`r3jax.core.iwcv.held_out_score` (D1, D2), as R^3 scores its fits.
+
+The optimiser is an optax factory with a ``learning_rate`` argument (Adam by
+default), wrapped in :func:`optax.inject_hyperparams` so that the learning
+rate is a traced leaf of its state (``hp.learning_rate``): a sweep over it is
+one program. The state, one per subsystem, is the loop's learner state; it
+is not R^3's ``()``, so PG cannot share a scenario axis (one ``vmap``) with
+the R^3 scenarios, and the runner does not offer it.
+"""
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from r3jax.core.aiw import (
+    SIGMA_FLOOR,
+    effective_sample_size,
+    flattened_log_weights,
+    normalised_log_weights,
+)
+from r3jax.core.iwcv import held_out_score, select_nu, stratified_folds
+from r3jax.core.policy import GaussianPolicy
+from r3jax.core.stats import EpisodeStats, residual_sums, trajectory_log_likelihood
+from r3jax.learn.buffer import Buffer
+from r3jax.learn.loop import Improver, Loop, make_loop
+from r3jax.learn.r3 import R3Config, _per_subsystem, newest_dataset
+from r3jax.tasks.base import Task
+
+
+class PGHyperparams(NamedTuple):
+    """Traced numbers of PG and AIW-PG (the loop's own fields included).
+
+    Attributes:
+      nu: fixed flattening parameter, used when ``select_nu`` is false.
+      select_nu: choose ``nu`` by IWCV over ``nu_grid`` (AIW-PG).
+      nu_grid: ``[G]`` IWCV candidates.
+      gamma: discount factor.
+      sigma_floor: lower bound on every learned ``sigma``.
+      init_k_low, init_k_high, init_sigma: the initial policy, as in
+        :class:`r3jax.learn.r3.Hyperparams`.
+      task_params: the task's parameter pytree.
+      reuse: use the whole buffer (AIW-PG) or ``D^L`` alone (PG).
+      learning_rate: the optimiser's step size.
+    """
+
+    nu: jax.Array
+    select_nu: jax.Array
+    nu_grid: jax.Array
+    gamma: jax.Array
+    sigma_floor: jax.Array
+    init_k_low: jax.Array
+    init_k_high: jax.Array
+    init_sigma: jax.Array
+    task_params: Any
+    reuse: jax.Array
+    learning_rate: jax.Array
+
+
+def pg_hyperparams(
+    task: Task,
+    *,
+    nu: float = 0.0,
+    select_nu: bool = False,
+    nu_grid=tuple(i / 10 for i in range(11)),
+    gamma: float = 0.95,
+    sigma_floor: float = SIGMA_FLOOR,
+    init_k_low=0.0,
+    init_k_high=0.1,
+    init_sigma=0.2,
+    task_params: Any = None,
+    reuse: bool = True,
+    learning_rate: float = 0.05,
+) -> PGHyperparams:
+    """:class:`PGHyperparams` as arrays, with the defaults of the R^3 runs."""
+    as_array = jnp.asarray
+    return PGHyperparams(
+        nu=as_array(nu, float),
+        select_nu=as_array(select_nu, bool),
+        nu_grid=as_array(nu_grid, float),
+        gamma=as_array(gamma, float),
+        sigma_floor=as_array(sigma_floor, float),
+        init_k_low=as_array(init_k_low, float),
+        init_k_high=as_array(init_k_high, float),
+        init_sigma=as_array(init_sigma, float),
+        task_params=task.default_params() if task_params is None else task_params,
+        reuse=as_array(reuse, bool),
+        learning_rate=as_array(learning_rate, float),
+    )
+
+
+class PGInfo(NamedTuple):
+    """What the PG improver reports on each update ``theta_L -> theta_{L+1}``."""
+
+    nu: jax.Array  # [A] flattening parameter of the step
+    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (computed in every mode)
+    ess: jax.Array  # [A] effective sample size of the flattened weights w^nu
+    grad_norm: jax.Array  # [A] norm of the gradient in (k, log sigma)
+
+
+def score_functions(
+    stats: EpisodeStats, k: jax.Array, sigma: jax.Array
+) -> tuple[jax.Array, jax.Array]:
+    """``grad_k log P(d)`` ``[E, b]`` and ``grad_{log sigma} log P(d)`` ``[E]``.
+
+    ``(cross_d - gram_d k) / sigma^2`` and ``rss_d(k) / sigma^2 - N_d``, over
+    the steps each episode took.
+    """
+    grad_k = (stats.cross - jnp.einsum("ebc,c->eb", stats.gram, k)) / sigma**2
+    grad_log_sigma = residual_sums(stats, k) / sigma**2 - stats.steps
+    return grad_k, grad_log_sigma
+
+
+def policy_gradient(
+    grad_k: jax.Array,
+    grad_log_sigma: jax.Array,
+    returns: jax.Array,
+    log_v: jax.Array,
+    use: jax.Array,
+) -> dict[str, jax.Array]:
+    """``g = sum_d c_d (R(d) - b) grad log P(d)`` with ``c = v / sum v``.
+
+    Args:
+      grad_k, grad_log_sigma: :func:`score_functions` of the used episodes.
+      returns: ``[E]`` returns ``R(d)``.
+      log_v: ``[E]`` log weights, e.g. ``nu log w(d)``.
+      use: ``[E]`` booleans.
+
+    Returns:
+      ``{"k": [b], "log_sigma": []}``; zeros when nothing carries weight.
+    """
+    v = normalised_log_weights(log_v, use)
+    total = jnp.sum(v)
+    c = v / jnp.where(total > 0, total, 1.0)
+    advantage = c * (returns - jnp.sum(c * returns))
+    return {"k": advantage @ grad_k, "log_sigma": advantage @ grad_log_sigma}
+
+
+def pg_improver(
+    config: R3Config,
+    optimizer: Callable[..., optax.GradientTransformation] = optax.adam,
+) -> Improver:
+    """PG and AIW-PG (module doc) as an :class:`Improver`.
+
+    Args:
+      config: static configuration; ``folds`` and ``normalizer`` set the IWCV.
+      optimizer: an optax factory taking ``learning_rate`` (``optax.adam``,
+        ``optax.sgd``, ...); the learning rate comes from ``hp``.
+
+    The learner state is the optimiser's state, one per subsystem (leaves
+    ``[A, ...]``).
+    """
+    num_folds = config.folds
+
+    def transformation(hp: PGHyperparams) -> optax.GradientTransformation:
+        return optax.inject_hyperparams(optimizer)(learning_rate=hp.learning_rate)
+
+    def as_params(k, sigma):
+        return {"k": k, "log_sigma": jnp.log(sigma)}
+
+    def init(policy: GaussianPolicy, hp: PGHyperparams):
+        tx = transformation(hp)
+        return jax.vmap(lambda k, s: tx.init(as_params(k, s)))(policy.k, policy.sigma)
+
+    def step_and_choose(use, fold_ids, k, sigma, opt_state, hp, sub):
+        """Choose ``nu`` and take one step for one subsystem."""
+        stats, returns, log_p_behaviour = sub
+        tx, params = transformation(hp), as_params(k, sigma)
+        log_w = trajectory_log_likelihood(stats, k, sigma) - log_p_behaviour
+        grad_k, grad_log_sigma = score_functions(stats, k, sigma)
+
+        def ascend(nu, train):
+            log_v = flattened_log_weights(log_w, nu)
+            gradient = policy_gradient(grad_k, grad_log_sigma, returns, log_v, train)
+            descent = jax.tree.map(jnp.negative, gradient)  # optax minimises
+            updates, state = tx.update(descent, opt_state, params)
+            new = optax.apply_updates(params, updates)
+            sigma_new = jnp.maximum(jnp.exp(new["log_sigma"]), hp.sigma_floor)
+            return new["k"], sigma_new, state, gradient
+
+        own = (use[:, None] & (fold_ids[:, None] == jnp.arange(num_folds))).astype(
+            sigma.dtype
+        )  # [C, K]
+
+        def score(nu):
+            folds = jnp.arange(num_folds)
+            k_out, sigma_out, _, _ = jax.vmap(
+                lambda f: ascend(nu, use & (fold_ids != f))
+            )(folds)
+            # Each episode is validated by the step that did not see it.
+            own_sigma = jnp.where(use, own @ sigma_out, 1.0)
+            log_lik = trajectory_log_likelihood(stats, own @ k_out, own_sigma)
+            return held_out_score(
+                log_lik - log_p_behaviour,
+                returns,
+                fold_ids,
+                num_folds,
+                config.normalizer,
+                use,
+            )
+
+        scores = jax.vmap(score)(hp.nu_grid)
+        nu = jnp.where(hp.select_nu, select_nu(scores, hp.nu_grid), hp.nu)
+        k_new, sigma_new, state, gradient = ascend(nu, use)
+        info = PGInfo(
+            nu=nu,
+            iwcv=scores,
+            ess=effective_sample_size(flattened_log_weights(log_w, nu), use),
+            grad_norm=jnp.sqrt(sum(jnp.sum(g**2) for g in jax.tree.leaves(gradient))),
+        )
+        return (k_new, sigma_new, state), info
+
+    def improve(key, buffer: Buffer, policy: GaussianPolicy, opt_state, hp):
+        use = jnp.where(hp.reuse, buffer.mask, newest_dataset(buffer))
+        fold_ids = stratified_folds(key, buffer.dataset_id, num_folds)
+        per_sub = _per_subsystem((buffer.stats, buffer.returns, buffer.log_p_behaviour))
+        (k, sigma, opt_state), info = jax.vmap(
+            step_and_choose, (None, None, 0, 0, 0, None, 0)
+        )(use, fold_ids, policy.k, policy.sigma, opt_state, hp, per_sub)
+        return GaussianPolicy(k, sigma), opt_state, info
+
+    return Improver(init, improve)
+
+
+def make_pg(
+    config: R3Config,
+    optimizer: Callable[..., optax.GradientTransformation] = optax.adam,
+) -> Loop:
+    """The loop of :mod:`r3jax.learn.loop` with the :func:`pg_improver`."""
+    return make_loop(config, pg_improver(config, optimizer))
+
+
+__all__ = [
+    "PGHyperparams",
+    "PGInfo",
+    "make_pg",
+    "pg_hyperparams",
+    "pg_improver",
+    "policy_gradient",
+    "score_functions",
+]

@@ -22,10 +22,16 @@ FLOOR = 1e-3
 STEP = R3Config(task=TASK, iterations=4, episodes=5, folds=5, normalizer="pooled")
 SGD = pg_improver(STEP, optax.sgd)
 ADAM = pg_improver(STEP)
-SMALL = R3Config(
-    task=TASK, iterations=3, episodes=5, steps=6, eval_episodes=8, normalizer="pooled"
+#: The whole loop on the plate, 10 iterations of M = 5: the learning runs and
+#: the machinery tests share its two compiled programs.
+LEARN = R3Config(
+    task=TASK, iterations=10, episodes=5, eval_episodes=100, normalizer="pooled"
 )
-LOOP = make_pg(SMALL)
+LOOP = make_pg(LEARN)
+LOOP_SCENARIOS = {
+    "PG": pg_hyperparams(TASK, learning_rate=0.05, reuse=False),
+    "AIW-PG": pg_hyperparams(TASK, learning_rate=0.02, select_nu=True),
+}
 
 
 def hp(**kwargs):
@@ -48,6 +54,15 @@ def adam_step():
 @pytest.fixture(scope="module")
 def train_jit():
     return jax.jit(LOOP.train)
+
+
+@pytest.fixture(scope="module")
+def plate_runs():
+    """``(keys [T], (final state, metrics) [S, T, ...])``: PG and AIW-PG, 8
+    trials (seed 42), vmapped in one program."""
+    keys = jax.random.split(jax.random.key(42), 8)
+    train = jax.jit(jax.vmap(jax.vmap(LOOP.train, (0, None)), (None, 0)))
+    return keys, train(keys, stack(list(LOOP_SCENARIOS.values())))
 
 
 def _raw(buffer, phi, actions, policy):
@@ -179,20 +194,21 @@ def test_jit_matches_no_jit(adam_step):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
 
 
-def test_vmap_over_trials_matches_a_python_loop(train_jit):
-    keys = jax.random.split(jax.random.key(5), 2)
-    hparams = hp(select_nu=True)
-    state, metrics = jax.jit(jax.vmap(LOOP.train, (0, None)))(keys, hparams)
+def test_vmap_matches_a_python_loop(train_jit, plate_runs):
+    keys, (state, metrics) = plate_runs
     batched = (state.policy, state.learner, metrics)
-    for t in range(2):
-        state, metrics = train_jit(keys[t], hparams)
-        single = (state.policy, state.learner, metrics)
-        for a, b in zip(jax.tree.leaves(batched), jax.tree.leaves(single), strict=True):
-            np.testing.assert_allclose(a[t], b, rtol=1e-5, atol=1e-6)
+    for s, hparams in enumerate(LOOP_SCENARIOS.values()):
+        for t in range(2):
+            state, metrics = train_jit(keys[t], hparams)
+            single = (state.policy, state.learner, metrics)
+            for a, b in zip(
+                jax.tree.leaves(batched), jax.tree.leaves(single), strict=True
+            ):
+                np.testing.assert_allclose(a[s, t], b, rtol=1e-5, atol=1e-6)
 
 
 def test_same_key_same_result(train_jit):
-    hparams = hp(select_nu=True)
+    hparams = LOOP_SCENARIOS["AIW-PG"]
     a = train_jit(jax.random.key(6), hparams)
     b = train_jit(jax.random.key(6), hparams)
     c = train_jit(jax.random.key(7), hparams)
@@ -200,10 +216,10 @@ def test_same_key_same_result(train_jit):
         np.testing.assert_array_equal(x, y)
     assert not np.array_equal(a[1].expected_return, c[1].expected_return)
     # The optimiser's state is the learner state, carried across iterations.
-    np.testing.assert_array_equal(a[0].learner.count, SMALL.iterations)
+    np.testing.assert_array_equal(a[0].learner.count, LEARN.iterations)
 
 
-def test_pg_and_aiw_pg_learn_on_the_plate():
+def test_pg_and_aiw_pg_learn_on_the_plate(plate_runs):
     """Ten iterations (M = 5, 8 trials, seed 42, Adam) must gain over theta_1.
 
     Measured: PG (lr 0.05, no reuse) gains 0.21 on average (median 0.26),
@@ -212,19 +228,8 @@ def test_pg_and_aiw_pg_learn_on_the_plate():
     sign flipped they lose 2.5 and 0.5; with the returns replaced by noise
     their mean gains are -0.12 and -0.06 (medians 0.10 and 0.08).
     """
-    config = R3Config(
-        task=TASK, iterations=10, episodes=5, eval_episodes=100, normalizer="pooled"
-    )
-    hparams = stack(
-        [
-            pg_hyperparams(TASK, learning_rate=0.05, reuse=False),
-            pg_hyperparams(TASK, learning_rate=0.02, select_nu=True),
-        ]
-    )
-    train = jax.jit(jax.vmap(jax.vmap(make_pg(config).train, (0, None)), (None, 0)))
-    keys = jax.random.split(jax.random.key(42), 8)
-    returns = np.asarray(train(keys, hparams)[1].expected_return[..., 0])  # [S, T, L]
+    returns = np.asarray(plate_runs[1][1].expected_return[..., 0])  # [S, T, L]
     gains = returns[..., -3:].mean(axis=-1) - returns[..., 0]
-    for name, gain in zip(("PG", "AIW-PG"), gains, strict=True):
+    for name, gain in zip(LOOP_SCENARIOS, gains, strict=True):
         assert gain.mean() > 0.05, f"{name}: mean gain {gain.mean():.3f}"
         assert np.median(gain) > 0.15, f"{name}: median gain {np.median(gain):.3f}"

@@ -41,24 +41,29 @@ def hp(**kwargs):
     )
 
 
-#: Scenarios of the whole loop, as the runner builds them: one program.
+#: The new scenarios for the improver alone.
 SCENARIOS = {
-    "NIW": hp(),
-    "R3": hp(select_nu=True),
     "RWR-best": hp(best_n=5),
     "R3-age": hp(select_nu=True, age_grid=AGE_GRID),
 }
-SMALL = R3Config(
+#: The whole loop on the plate, 10 iterations of M = 5: the learning runs
+#: and the machinery tests share its two compiled programs.
+LEARN = R3Config(
     task=TASK,
-    iterations=3,
+    iterations=10,
     episodes=5,
-    steps=6,
-    eval_episodes=8,
+    eval_episodes=100,
     normalizer="pooled",
-    nu_grid_size=len(NU_GRID),
     age_grid_size=len(AGE_GRID),
 )
-LOOP = make_r3(SMALL)
+LOOP = make_r3(LEARN)
+#: Its scenarios as the runner builds them (the default grid of 11 nu).
+LOOP_SCENARIOS = {
+    "NIW": hyperparams(TASK, age_grid=ONES),
+    "R3": hyperparams(TASK, select_nu=True, age_grid=ONES),
+    "RWR-best": hyperparams(TASK, best_n=10, age_grid=ONES),
+    "R3-age": hyperparams(TASK, select_nu=True, age_grid=AGE_GRID),
+}
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +77,12 @@ def train_jit():
 
 
 @pytest.fixture(scope="module")
-def train_scenarios():
-    return jax.jit(jax.vmap(jax.vmap(LOOP.train, (0, None)), (None, 0)))
+def plate_runs():
+    """``(keys [T], metrics [S, T, L, ...])``: every scenario of
+    :data:`LOOP_SCENARIOS`, 8 trials (seed 42), vmapped in one program."""
+    keys = jax.random.split(jax.random.key(42), 8)
+    train = jax.jit(jax.vmap(jax.vmap(LOOP.train, (0, None)), (None, 0)))
+    return keys, train(keys, stack(list(LOOP_SCENARIOS.values())))[1]
 
 
 def test_best_episodes_keeps_the_largest_and_breaks_ties_to_the_latest():
@@ -241,13 +250,11 @@ def test_jit_matches_no_jit(improve_jit):
         np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
 
 
-def test_scenarios_vmap_together_like_a_python_loop(train_jit, train_scenarios):
-    names = list(SCENARIOS)
-    keys = jax.random.split(jax.random.key(3), 2)
-    batched = train_scenarios(keys, stack([SCENARIOS[n] for n in names]))[1]
-    for s, name in enumerate(names):
+def test_scenarios_vmap_together_like_a_python_loop(train_jit, plate_runs):
+    keys, batched = plate_runs
+    for s, name in enumerate(LOOP_SCENARIOS):
         for t in range(2):
-            single = train_jit(keys[t], SCENARIOS[name])[1]
+            single = train_jit(keys[t], LOOP_SCENARIOS[name])[1]
             for a, b in zip(
                 jax.tree.leaves(batched), jax.tree.leaves(single), strict=True
             ):
@@ -256,48 +263,33 @@ def test_scenarios_vmap_together_like_a_python_loop(train_jit, train_scenarios):
 
 @pytest.mark.parametrize("name", ["RWR-best", "R3-age"])
 def test_same_key_same_result(train_jit, name):
-    a = train_jit(jax.random.key(4), SCENARIOS[name])[1]
-    b = train_jit(jax.random.key(4), SCENARIOS[name])[1]
-    c = train_jit(jax.random.key(5), SCENARIOS[name])[1]
+    a = train_jit(jax.random.key(4), LOOP_SCENARIOS[name])[1]
+    b = train_jit(jax.random.key(4), LOOP_SCENARIOS[name])[1]
+    c = train_jit(jax.random.key(5), LOOP_SCENARIOS[name])[1]
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(x, y)
     assert not np.array_equal(a.expected_return, c.expected_return)
 
 
-def test_rwr_best_leaves_niw_once_the_buffer_exceeds_n(train_jit):
-    a = train_jit(jax.random.key(4), SCENARIOS["RWR-best"])[1]
-    # The selection reads R', so RWR-best departs from NIW once the buffer
-    # holds more than n = 5 episodes, and not before.
-    niw = train_jit(jax.random.key(4), SCENARIOS["NIW"])[1]
-    np.testing.assert_array_equal(a.k[:2], niw.k[:2])
-    assert not np.array_equal(a.k[2], niw.k[2])
-    np.testing.assert_allclose(a.info.ess, 5.0, rtol=1e-5)
+def test_rwr_best_leaves_niw_once_the_buffer_exceeds_n(plate_runs):
+    _, metrics = plate_runs
+    names = list(LOOP_SCENARIOS)
+    best, niw = (metrics.k[names.index(n)] for n in ("RWR-best", "NIW"))
+    # The selection reads R', so RWR-best (n = 10) departs from NIW once the
+    # buffer holds more than 10 episodes (theta_4 on), and not before.
+    np.testing.assert_array_equal(best[:, :3], niw[:, :3])
+    assert not np.array_equal(best[:, 3], niw[:, 3])
+    ess = metrics.info.ess[names.index("RWR-best"), ..., 0]  # [T, L]
+    np.testing.assert_allclose(ess, [[5] + [10] * 9] * 8, rtol=1e-5)
 
 
 @pytest.fixture(scope="module")
-def plate_gains():
+def plate_gains(plate_runs):
     """``{scenario: [T] gain}``: mean J over the last 3 of 10 iterations minus
-    J(theta_1), 8 trials (seed 42, M = 5), both new scenarios in one program."""
-    config = R3Config(
-        task=TASK,
-        iterations=10,
-        episodes=5,
-        eval_episodes=100,
-        normalizer="pooled",
-        age_grid_size=len(AGE_GRID),
-    )
-    names = ("RWR-best", "R3-age")
-    hparams = stack(
-        [
-            hyperparams(TASK, best_n=10, age_grid=ONES),
-            hyperparams(TASK, select_nu=True, age_grid=AGE_GRID),
-        ]
-    )
-    train = jax.jit(jax.vmap(jax.vmap(make_r3(config).train, (0, None)), (None, 0)))
-    keys = jax.random.split(jax.random.key(42), 8)
-    returns = np.asarray(train(keys, hparams)[1].expected_return[..., 0])  # [S, T, L]
+    J(theta_1), 8 trials (seed 42, M = 5)."""
+    returns = np.asarray(plate_runs[1].expected_return[..., 0])  # [S, T, L]
     gains = returns[..., -3:].mean(axis=-1) - returns[..., 0]
-    return dict(zip(names, gains, strict=True))
+    return dict(zip(LOOP_SCENARIOS, gains, strict=True))
 
 
 def test_rwr_best_learns_on_the_plate(plate_gains):

@@ -30,8 +30,16 @@ def log_p_trajectory(phi_e, a_e, k, sigma, alive_e=None):
     return sum(log_pi(a_e[n], phi_e[n], k, sigma) for n in steps)
 
 
+def _nu_of(nu, e):
+    """Episode ``e``'s flattening: ``nu`` is one number or one per episode."""
+    return nu[e] if np.ndim(nu) else nu
+
+
 def aiw_fit(phi, actions, returns, log_w, nu, mask=None, step_mask=None):
-    """Eq. (7) with c_d = R'(d) w(d)^nu; no floor, no ridge."""
+    """Eq. (7) with c_d = R'(d) w(d)^nu_d; no floor, no ridge.
+
+    ``nu`` is one number for every episode (the paper's common value) or a
+    sequence of one per episode (Sec. 3.1's "different for each D^l")."""
     phi = np.asarray(phi, np.float64)
     actions = np.asarray(actions, np.float64)
     num_episodes, num_steps, b = phi.shape
@@ -45,7 +53,7 @@ def aiw_fit(phi, actions, returns, log_w, nu, mask=None, step_mask=None):
     for e in range(num_episodes):
         if not mask[e]:
             continue
-        c = returns[e] * math.exp(nu * log_w[e])
+        c = returns[e] * math.exp(_nu_of(nu, e) * log_w[e])
         for n in range(num_steps):
             if not step_mask[e, n]:
                 continue
@@ -59,7 +67,7 @@ def aiw_fit(phi, actions, returns, log_w, nu, mask=None, step_mask=None):
     for e in range(num_episodes):
         if not mask[e]:
             continue
-        c = returns[e] * math.exp(nu * log_w[e])
+        c = returns[e] * math.exp(_nu_of(nu, e) * log_w[e])
         for n in range(num_steps):
             if step_mask[e, n]:
                 rss += c * (actions[e, n] - k @ phi[e, n]) ** 2
@@ -82,7 +90,7 @@ def iwcv_scores(
     step_mask=None,
 ):
     """K-fold IWCV of Sec. 3.2 with the fitted policy's weight (docs/design.md,
-    D1)."""
+    D1). Each candidate of ``nu_grid`` is a number or one ``nu`` per episode."""
     num_episodes = len(returns_fit)
     if mask is None:
         mask = np.ones(num_episodes, bool)
@@ -116,4 +124,108 @@ def iwcv_scores(
             scores.append(pooled_num / pooled_den)
         else:
             scores.append(sum(fold_scores) / num_folds)
+    return np.array(scores)
+
+
+def best_episodes(em_weights, mask, n):
+    """RWR-best's choice: the ``n`` masked episodes of largest ``R'(d)``, ties
+    to the later slot; all of them when ``n <= 0``. A boolean list."""
+    used = [e for e in range(len(em_weights)) if mask[e]]
+    ranked = sorted(used, key=lambda e: (-em_weights[e], -e))
+    keep = ranked if n <= 0 else ranked[:n]
+    return [e in keep for e in range(len(em_weights))]
+
+
+def dataset_ages(dataset_ids, mask):
+    """R^3-age's exponents ``max(L - 1 - l, 0)``, ``L`` the newest filled
+    dataset (its own weights are 1); 0 for empty slots."""
+    newest = max(dataset_ids[e] for e in range(len(mask)) if mask[e])
+    return [
+        max(newest - 1 - dataset, 0) if used else 0
+        for dataset, used in zip(dataset_ids, mask, strict=True)
+    ]
+
+
+def age_flattening(nu0, rho, ages):
+    """Sec. 3.1's per-dataset flattening of R^3-age: ``nu_l = nu0 rho^age``."""
+    return [nu0 * rho**age for age in ages]
+
+
+def select_nu_and_rho(scores, nu_grid, rho_grid):
+    """argmax over ``scores[g][r]``; ties (within ``64 eps |max|`` in float64)
+    to the smallest ``nu0``, then the largest ``rho``."""
+    best = max(max(row) for row in scores)
+    tolerance = 64 * np.finfo(np.float64).eps * abs(best)
+    tied = [
+        (nu_grid[g], -rho_grid[r])
+        for g in range(len(nu_grid))
+        for r in range(len(rho_grid))
+        if scores[g][r] >= best - tolerance
+    ]
+    nu0, minus_rho = min(tied)
+    return nu0, -minus_rho
+
+
+def grad_log_p_trajectory(phi_e, a_e, k, sigma):
+    """Per-step sums of REINFORCE's scores for one episode: ``(d/dk, d/dlog
+    sigma)`` of ``log prod_n pi(a_n | s_n)``, from Eq. (4)."""
+    grad_k = np.zeros(len(k))
+    grad_log_sigma = 0.0
+    for n in range(len(a_e)):
+        residual = a_e[n] - sum(k[i] * phi_e[n][i] for i in range(len(k)))
+        for i in range(len(k)):
+            grad_k[i] += residual * phi_e[n][i] / sigma**2
+        grad_log_sigma += residual**2 / sigma**2 - 1.0
+    return grad_k, grad_log_sigma
+
+
+def policy_gradient(phi, actions, returns, log_w, nu, k, sigma, mask):
+    """``g = sum_d c_d (R(d) - b) grad log P(d)``, ``c = w^nu / sum w^nu``,
+    ``b = sum_d c_d R(d)``: the gradient in ``(k, log sigma)``."""
+    used = [e for e in range(len(returns)) if mask[e]]
+    if not used:
+        return np.zeros(len(k)), 0.0
+    top = max(nu * log_w[e] for e in used)
+    v = {e: math.exp(nu * log_w[e] - top) for e in used}
+    total = sum(v.values())
+    baseline = sum(v[e] * returns[e] for e in used) / total
+    grad_k, grad_log_sigma = np.zeros(len(k)), 0.0
+    for e in used:
+        gk, gs = grad_log_p_trajectory(phi[e], actions[e], k, sigma)
+        weight = v[e] / total * (returns[e] - baseline)
+        grad_k += weight * gk
+        grad_log_sigma += weight * gs
+    return grad_k, grad_log_sigma
+
+
+def sgd_step(k, sigma, gradient, learning_rate, sigma_floor):
+    """Gradient ascent in ``(k, log sigma)``; ``sigma`` floored."""
+    grad_k, grad_log_sigma = gradient
+    k_new = np.asarray(k) + learning_rate * grad_k
+    sigma_new = math.exp(math.log(sigma) + learning_rate * grad_log_sigma)
+    return k_new, max(sigma_new, sigma_floor)
+
+
+def pg_iwcv_scores(
+    phi, actions, returns, log_p_behaviour, log_w, fold_ids, nu_grid, k, sigma,
+    num_folds, learning_rate, sigma_floor, mask,
+):  # fmt: skip
+    """AIW-PG's pooled K-fold IWCV: for each ``nu`` and fold, the SGD step
+    from the other folds' gradient, scored on the fold with its own weight."""
+    scores = []
+    for nu in nu_grid:
+        numerator = denominator = 0.0
+        for fold in range(num_folds):
+            train = [mask[e] and fold_ids[e] != fold for e in range(len(returns))]
+            gradient = policy_gradient(
+                phi, actions, returns, log_w, nu, k, sigma, train
+            )
+            k_f, sigma_f = sgd_step(k, sigma, gradient, learning_rate, sigma_floor)
+            for e in range(len(returns)):
+                if mask[e] and fold_ids[e] == fold:
+                    log_p = log_p_trajectory(phi[e], actions[e], k_f, sigma_f)
+                    w = math.exp(log_p - log_p_behaviour[e])
+                    numerator += returns[e] * w
+                    denominator += w
+        scores.append(numerator / denominator)
     return np.array(scores)

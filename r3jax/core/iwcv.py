@@ -28,6 +28,12 @@ grid's order, and a non-finite score never chosen (:func:`select_nu`). All
 ``G x K`` fits and scores are vectorised: one call, no Python loop over ``nu``
 or folds.
 
+A candidate may also be one ``nu`` per episode (a row of an ``[G, E]`` grid,
+in :func:`iwcv_scores_from_stats`): Sec. 3.1's flattening "different for each
+``D^l``". R^3-age scores the ``G x R`` grid ``nu_l = nu0 rho^(L - 1 - l)``
+this way and picks its argmax with :func:`select_nu_and_rho`
+(docs/design.md, D19).
+
 Input contract of :func:`iwcv_scores` (:mod:`r3jax.core.checks`): with
 concrete arguments (outside ``jit``) it raises ``ValueError`` naming the
 argument for ``K < 2``, fold ids that are not integers or (for used episodes)
@@ -168,6 +174,36 @@ def _score(log_w, returns, in_fold, mask, normalizer):
     return jnp.where(used_count > 0, mean, 0.0)
 
 
+def held_out_score(
+    log_w: jax.Array,
+    returns: jax.Array,
+    fold_ids: jax.Array,
+    num_folds: int,
+    normalizer: str = "stable",
+    mask: jax.Array | None = None,
+) -> jax.Array:
+    """One IWCV score ``[]`` from validation log-weights, for any learner.
+
+    Args:
+      log_w: ``[E]`` ``log P(d; theta_k) - log P(d; theta_l)``, where
+        ``theta_k`` is the policy learned *without* the fold ``k`` that holds
+        ``d`` (D1), and ``theta_l`` the policy that drew ``d``.
+      returns: ``[E]`` untransformed returns ``R(d)`` (D3).
+      fold_ids: ``[E]`` ints in ``[0, K)``; num_folds: ``K`` (static).
+      normalizer: ``"stable"``, ``"ordinary"`` or ``"pooled"`` (module doc).
+      mask: optional ``[E]`` booleans switching episodes off.
+
+    :func:`iwcv_scores_from_stats` is this for AIW's held-out fits; a policy
+    gradient learner (:mod:`r3jax.learn.pg`) scores its held-out steps so.
+    """
+    if normalizer not in NORMALIZERS:
+        raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {normalizer!r}")
+    if mask is None:
+        mask = jnp.ones(returns.shape, bool)
+    in_fold = mask[:, None] & (fold_ids[:, None] == jnp.arange(num_folds))
+    return _score(log_w, returns, in_fold, mask, normalizer)
+
+
 @partial(jax.jit, static_argnames=("num_folds", "normalizer"))
 def iwcv_scores_from_stats(
     stats: EpisodeStats,
@@ -182,7 +218,11 @@ def iwcv_scores_from_stats(
     mask: jax.Array | None = None,
     sigma_floor: float | jax.Array = SIGMA_FLOOR,
 ) -> jax.Array:
-    """:func:`iwcv_scores` from per-episode sufficient statistics: ``[G]``."""
+    """:func:`iwcv_scores` from per-episode sufficient statistics: ``[G]``.
+
+    ``nu_grid`` is ``[G]`` (one ``nu`` per candidate) or ``[G, E]`` (one per
+    candidate and episode); the other arguments are as in :func:`iwcv_scores`.
+    """
     if normalizer not in NORMALIZERS:
         raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {normalizer!r}")
     if mask is None:
@@ -276,7 +316,9 @@ def iwcv_scores(
     num_episodes, _ = checks.episodes(phi, actions, mask, step_mask)
     for name, x in {**per_episode, "fold_ids": fold_ids}.items():
         checks.shape(name, x, (num_episodes,))
-    checks.shape("nu_grid", nu_grid, (None,))
+    # A candidate is one nu, or one nu per episode (a row of [G, E]).
+    grid_shape = (None,) if np.ndim(nu_grid) < 2 else (None, num_episodes)
+    checks.shape("nu_grid", nu_grid, grid_shape)
     checks.fold_ids("fold_ids", fold_ids, num_folds, mask)
     for name, x in per_episode.items():
         checks.finite(name, x)
@@ -317,7 +359,8 @@ def _usable(per_step, per_episode, fold_ids, mask, step_mask, nu_grid, num_folds
     ok &= checks.steps_usable(*per_step, step_mask)
     for x in per_episode:
         ok &= jnp.all(jnp.isfinite(x))
-    return ok & jnp.isfinite(nu_grid)
+    # One flag per candidate, whether it is one nu or one per episode.
+    return ok & jnp.all(jnp.isfinite(nu_grid.reshape(nu_grid.shape[0], -1)), axis=1)
 
 
 def select_nu(scores: jax.Array, nu_grid: jax.Array) -> jax.Array:
@@ -352,3 +395,37 @@ def select_nu(scores: jax.Array, nu_grid: jax.Array) -> jax.Array:
     tied = jnp.where(jnp.any(valid), valid & (scores >= best - tolerance), candidate)
     smallest = jnp.min(jnp.where(tied, nu_grid, jnp.inf))
     return jnp.where(jnp.any(tied), smallest, jnp.nan).astype(nu_grid.dtype)
+
+
+def select_nu_and_rho(
+    scores: jax.Array, nu_grid: jax.Array, rho_grid: jax.Array
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The argmax ``(nu0, rho)`` of an IWCV grid ``scores: [G, R]``.
+
+    Args:
+      scores: ``[G, R]`` IWCV scores of the candidates ``(nu_grid[g],
+        rho_grid[r])``.
+      nu_grid: ``[G]``; rho_grid: ``[R]``.
+
+    Returns:
+      ``(nu0, rho, r)``: the chosen values and the column ``r`` of ``rho``.
+
+    Ties (within ``64 eps |max|``, as in :func:`select_nu`) go to the smallest
+    ``nu0`` and then to the largest ``rho``, by value: the least flattening,
+    then the least difference between datasets (``rho = 1`` is R^3's common
+    ``nu``). With ``nu0 = 0`` every ``rho`` gives the NIW fit, so such ties are
+    real, and the choice then reports ``rho = 1`` when the grid holds it. With
+    a single ``rho = 1`` this is :func:`select_nu`. As there, a non-finite
+    score (or a candidate with a NaN ``nu0`` or ``rho``) never wins; if no
+    score is finite, every finite candidate ties.
+    """
+    candidate = jnp.isfinite(nu_grid)[:, None] & jnp.isfinite(rho_grid)[None, :]
+    valid = candidate & jnp.isfinite(scores)
+    best = jnp.max(jnp.where(valid, scores, -jnp.inf))
+    tolerance = 64 * jnp.finfo(scores.dtype).eps * jnp.abs(best)
+    tied = jnp.where(jnp.any(valid), valid & (scores >= best - tolerance), candidate)
+    nu0 = jnp.min(jnp.where(tied, nu_grid[:, None], jnp.inf))
+    tied &= nu_grid[:, None] == nu0
+    rho = jnp.max(jnp.where(tied, rho_grid[None, :], -jnp.inf))
+    column = jnp.argmax(jnp.any(tied, axis=0) & (rho_grid == rho))
+    return nu0, rho, column

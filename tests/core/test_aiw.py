@@ -217,3 +217,29 @@ def test_vmap_over_a_grid_with_a_nan_nu_gives_nan_for_it_alone():
     assert np.all(np.isfinite(ks[0::2])) and np.all(np.isfinite(sigmas[0::2]))
     k, _ = aiw_fit(**{**args, "nu": 1.0})
     np.testing.assert_allclose(ks[2], k, rtol=1e-5, atol=1e-6)  # float32
+
+
+def test_per_episode_nu_matches_reference(x64):
+    # Sec. 3.1: a different flattening for each episode (R^3-age gives each
+    # dataset its own); a constant vector is the scalar nu exactly.
+    p = random_problem(seed=9)
+    nu = np.linspace(0.05, 1.0, 10)
+    k_ref, sigma_ref = reference.aiw_fit(
+        p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu
+    )
+    k, sigma = aiw_fit(p["phi"], p["actions"], p["returns_fit"], p["log_w"], nu)
+    np.testing.assert_allclose(k, k_ref, rtol=1e-9)
+    np.testing.assert_allclose(sigma, sigma_ref, rtol=1e-9)
+    args = (p["phi"], p["actions"], p["returns_fit"], p["log_w"])
+    for a, b in zip(aiw_fit(*args, np.full(10, 0.4)), aiw_fit(*args, 0.4), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # Zero entries are NIW for their episodes even where log w is infinite
+    # (the loop's fit_from_stats; the public aiw_fit refuses infinite input).
+    from r3jax.core.aiw import fit_from_stats
+    from r3jax.core.stats import episode_stats
+
+    log_w = np.where(np.arange(10) < 3, np.inf, p["log_w"])
+    nu_zero = np.where(np.arange(10) < 3, 0.0, 0.5)
+    stats = episode_stats(p["phi"], p["actions"])
+    k, sigma = fit_from_stats(stats, p["returns_fit"], log_w, nu_zero)
+    assert np.all(np.isfinite(k)) and np.isfinite(sigma)

@@ -31,6 +31,7 @@ def _cells(config, points):
         shapes = {
             "expected_return": runs + (1,),
             "nu": runs + (1,),
+            "rho": runs + (1,),
             "sigma": runs + (1,),
             "eval_steps": runs,
             "eval_completed": runs,

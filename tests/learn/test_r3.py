@@ -53,12 +53,23 @@ def test_same_key_same_result(train_jit):
     assert not np.array_equal(a.expected_return, c.expected_return)
 
 
-def test_jit_matches_no_jit(train_jit):
-    key = jax.random.key(1)
+@pytest.fixture(scope="module")
+def run_jit():
+    return jax.jit(R3_SMALL.run, static_argnums=2)
+
+
+def test_jit_matches_no_jit(run_jit):
+    # The last update of a run, eagerly and compiled, from the same state: a
+    # full buffer but one, every step of the loop (eager runs are slow, so
+    # the earlier iterations run compiled).
+    state, _ = run_jit(R3_SMALL.init(jax.random.key(1), HP), HP, 2)
     with jax.disable_jit():
-        eager = R3_SMALL.train(key, HP)[1]
-    jitted = train_jit(key, HP)[1]
+        eager = R3_SMALL.update(state, HP)
+    jitted = run_jit(state, HP, 1)
+    eager = (eager[0], jax.tree.map(lambda x: x[None], eager[1]))
     for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x, y = jax.random.key_data(x), jax.random.key_data(y)
         np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-5)
 
 
@@ -71,9 +82,9 @@ def test_vmap_over_trials_matches_python_loop(train_jit, train_trials):
             np.testing.assert_allclose(x[i], y, rtol=1e-5, atol=1e-6)
 
 
-def test_chunked_run_equals_whole_run(train_jit):
+def test_chunked_run_equals_whole_run(train_jit, run_jit):
     key = jax.random.key(5)
-    run = jax.jit(R3_SMALL.run, static_argnums=2)
+    run = run_jit
     state = R3_SMALL.init(key, HP)
     state, first = run(state, HP, 1)
     _, rest = run(state, HP, 2)

@@ -95,13 +95,14 @@ def test_r3_on_a_terminating_task_is_finite_and_jit_matches_no_jit(train_jit):
     for leaf in jax.tree.leaves(metrics):
         assert np.all(np.isfinite(leaf))
     assert np.all(metrics.eval_steps <= 12) and np.all(metrics.eval_completed <= 1)
-    np.testing.assert_array_equal(
-        state.buffer.stats.steps[:, 0] <= 12, True
-    )  # step counts, not N
-    assert np.asarray(state.buffer.stats.steps).min() < 12
+    steps = np.asarray(state.buffer.stats.steps)
+    assert steps.max() <= 12 and steps.min() < 12  # step counts, not N
+    # The last update, eagerly and compiled, from the state before it.
+    before, _ = jax.jit(R3.run, static_argnums=2)(R3.init(key, HP), HP, 2)
     with jax.disable_jit():
-        eager = R3.train(key, HP)[1]
-    for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(metrics), strict=True):
+        eager = R3.update(before, HP)[1]
+    last = jax.tree.map(lambda x: x[-1], metrics)
+    for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(last), strict=True):
         np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-5)
 
 

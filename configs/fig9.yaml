@@ -21,7 +21,7 @@ nu_grid: [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
 # dataset at L = 1; "pooled" self-normalises over all folds' episodes at once.
 normalizer: pooled
 scenarios: [NIW, IW, R3]
-eval_episodes: 15          # Monte Carlo episodes per J(theta_L), common random numbers
+eval_episodes: 10          # Monte Carlo episodes per J(theta_L), common random numbers
 sigma_floor: 0.001
 init_k: [0.0, 0.1]         # k ~ U[0, 0.1]^3 per subsystem, as in Sec. 4
 init_sigma: 0.2            # as in Sec. 4

@@ -51,7 +51,6 @@ import jax.numpy as jnp
 import optax
 
 from r3jax.core.aiw import (
-    SIGMA_FLOOR,
     effective_sample_size,
     flattened_log_weights,
     normalised_log_weights,
@@ -61,7 +60,7 @@ from r3jax.core.policy import GaussianPolicy
 from r3jax.core.stats import EpisodeStats, residual_sums, trajectory_log_likelihood
 from r3jax.learn.buffer import Buffer
 from r3jax.learn.loop import Improver, Loop, make_loop
-from r3jax.learn.r3 import R3Config, _per_subsystem, newest_dataset
+from r3jax.learn.r3 import R3Config, _per_subsystem, hyperparams, newest_dataset
 from r3jax.tasks.base import Task
 
 
@@ -95,35 +94,18 @@ class PGHyperparams(NamedTuple):
 
 
 def pg_hyperparams(
-    task: Task,
-    *,
-    nu: float = 0.0,
-    select_nu: bool = False,
-    nu_grid=tuple(i / 10 for i in range(11)),
-    gamma: float = 0.95,
-    sigma_floor: float = SIGMA_FLOOR,
-    init_k_low=0.0,
-    init_k_high=0.1,
-    init_sigma=0.2,
-    task_params: Any = None,
-    reuse: bool = True,
-    learning_rate: float = 0.05,
+    task: Task, *, learning_rate: float = 0.05, **values
 ) -> PGHyperparams:
-    """:class:`PGHyperparams` as arrays, with the defaults of the R^3 runs."""
-    as_array = jnp.asarray
-    return PGHyperparams(
-        nu=as_array(nu, float),
-        select_nu=as_array(select_nu, bool),
-        nu_grid=as_array(nu_grid, float),
-        gamma=as_array(gamma, float),
-        sigma_floor=as_array(sigma_floor, float),
-        init_k_low=as_array(init_k_low, float),
-        init_k_high=as_array(init_k_high, float),
-        init_sigma=as_array(init_sigma, float),
-        task_params=task.default_params() if task_params is None else task_params,
-        reuse=as_array(reuse, bool),
-        learning_rate=as_array(learning_rate, float),
-    )
+    """:class:`PGHyperparams` as arrays, with the defaults of the R^3 runs.
+
+    ``values`` are the shared fields of :func:`r3jax.learn.r3.hyperparams`
+    (``nu``, ``select_nu``, ``nu_grid``, ``gamma``, ``sigma_floor``,
+    ``init_k_low``, ``init_k_high``, ``init_sigma``, ``task_params``,
+    ``reuse``), converted the same way.
+    """
+    shared = hyperparams(task, **values)
+    fields = {name: getattr(shared, name) for name in PGHyperparams._fields[:-1]}
+    return PGHyperparams(**fields, learning_rate=jnp.asarray(learning_rate, float))
 
 
 class PGInfo(NamedTuple):

@@ -85,7 +85,11 @@ class Problem:
             raise ValueError(f"M = {episodes} is not divisible by K = {config.folds}")
         scenarios = []
         for name in config.scenarios:
-            nu = scenario_nu(name)
+            # Only the scenarios this baseline transcribes: RWR, RWR-best and
+            # R3-age fit other data than the whole buffer.
+            if name not in ("NIW", "IW", "R3", "AIW") and not name.startswith("nu="):
+                raise ValueError(f"the NumPy baseline has no scenario {name!r}")
+            nu = scenario_nu(name, config)
             scenarios.append((0.0 if nu is None else float(nu), nu is None))
         p = task_params
         return cls(

@@ -378,9 +378,19 @@ def iwcv_scores(p: Problem, z, log_em, log_w, log_p, returns, folds) -> np.ndarr
 
 
 def run_trial(
-    p: Problem, inputs: RandomInputs, trial: int, fixed_nu: float, choose: bool
+    p: Problem,
+    inputs: RandomInputs,
+    trial: int,
+    fixed_nu: float,
+    choose: bool,
+    score_fixed: bool = False,
 ) -> dict[str, np.ndarray]:
-    """One R^3 run (one trial of one scenario): metrics ``[L, ...]``."""
+    """One R^3 run (one trial of one scenario): metrics ``[L, ...]``.
+
+    A scenario with a fixed ``nu`` (``choose`` false) computes no IWCV
+    scores, and reports NaN, as r3jax does; ``score_fixed`` scores it all the
+    same (what r3jax did before it skipped that work).
+    """
     m, b = p.episodes, inputs.k0.shape[1]
     grid = np.asarray(p.nu_grid)
     capacity = p.iterations * m
@@ -418,17 +428,19 @@ def run_trial(
         used = (it + 1) * m
         z, log_em, log_p = z_all[:used], log_em_all[:used], log_p_all[:used]
         log_w = log_likelihood(z, k, sigma) - log_p
-        scores = iwcv_scores(
-            p,
-            z,
-            log_em,
-            log_w,
-            log_p,
-            returns_all[:used],
-            inputs.folds[trial, it, :used],
-        )
-
-        nu = select_nu(scores, grid) if choose else fixed_nu
+        if choose or score_fixed:
+            scores = iwcv_scores(
+                p,
+                z,
+                log_em,
+                log_w,
+                log_p,
+                returns_all[:used],
+                inputs.folds[trial, it, :used],
+            )
+            nu = select_nu(scores, grid) if choose else fixed_nu
+        else:  # a fixed nu needs no IWCV
+            scores, nu = np.full(grid.size, np.nan), fixed_nu
         log_w_nu = flattened(log_w, nu)
         k, sigma = weighted_fit(z, log_em + log_w_nu, b, p.sigma_floor)
         w, _ = _shifted(log_w_nu)
@@ -437,14 +449,19 @@ def run_trial(
     return out
 
 
-def run_cell(p: Problem, inputs: RandomInputs) -> dict[str, np.ndarray]:
+def run_cell(
+    p: Problem, inputs: RandomInputs, score_fixed: bool = False
+) -> dict[str, np.ndarray]:
     """All scenarios and trials of a cell, shaped like r3jax's ``Metrics``.
 
     Returns arrays ``[S, T, L, A, ...]`` (``A = 1``) named as the fields of
     ``r3jax.learn.r3.Metrics``.
     """
     runs = [
-        [run_trial(p, inputs, t, nu, choose) for t in range(len(inputs.k0))]
+        [
+            run_trial(p, inputs, t, nu, choose, score_fixed)
+            for t in range(len(inputs.k0))
+        ]
         for nu, choose in p.scenarios
     ]
     return {

@@ -25,6 +25,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("config")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument(
+        "--score-fixed",
+        action="store_true",
+        help="compute IWCV scores for the scenarios that fix nu too (r3jax does "
+        "not: they report NaN)",
+    )
     args = parser.parse_args()
     config = load(args.config, tuple(args.set))
     task, _ = make_task(config, args.config)
@@ -35,7 +41,7 @@ def main() -> None:
             problem = numpy_r3.Problem.from_config(point.config, m, point.task_params)
             inputs = numpy_r3.prepare_inputs(point.config, m)
             start = time.perf_counter()
-            numpy_r3.run_cell(problem, inputs)
+            numpy_r3.run_cell(problem, inputs, args.score_fixed)
             numpy_seconds += time.perf_counter() - start
     print(json.dumps({"points": len(points), "numpy_seconds": numpy_seconds}))
 

@@ -49,6 +49,7 @@ r3jax.configure_cpu()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
 
 from benchmarks import floor  # noqa: E402
 from benchmarks.timing import ROOT, median  # noqa: E402
@@ -56,7 +57,7 @@ from r3jax.core.iwcv import select_nu_and_rho  # noqa: E402
 from r3jax.core.stats import trajectory_log_likelihood  # noqa: E402
 from r3jax.learn import r3  # noqa: E402
 from r3jax.learn.buffer import append  # noqa: E402
-from r3jax.learn.loop import summarise_dataset  # noqa: E402
+from r3jax.learn.loop import make_loop, summarise_dataset  # noqa: E402
 from r3jax.learn.rollout import episode_start, rollout_batch  # noqa: E402
 from r3jax.runner import experiments, learners, parallel  # noqa: E402
 from r3jax.runner.config import load  # noqa: E402
@@ -224,7 +225,7 @@ def components(config, task, m: int, state, hp):
 def profile_cell(config, task, m: int, mesh, rounds: int, peaks: dict) -> dict:
     family, names = learners.families(config.scenarios)[0]
     static = learners.static_config(config, task, m, family)
-    loop = family.loop(config, static)
+    loop = make_loop(static, family.improver(config, static))
     points = experiments.make_points(config, task)
     hp = parallel.place(
         scenario_hyperparams(points[0].config, task, points[0].task_params, names),
@@ -233,8 +234,12 @@ def profile_cell(config, task, m: int, mesh, rounds: int, peaks: dict) -> dict:
     )
     keys = experiments.sharded_trial_keys(config, m, mesh)
     by_trial = parallel.trial_sharding(mesh, axis=1)
+    # The whole run as the runner builds it (R^3's improver in turn, so that
+    # NIW and IW skip IWCV); the components below run every scenario side by
+    # side, IWCV included.
+    select_nu = np.asarray(hp.select_nu)
     train = experiments.with_key_data(
-        jax.vmap(jax.vmap(loop.train, (0, None)), (None, 0))
+        learners.family_loop(config, static, family, select_nu).train
     )
     init = jax.jit(
         experiments.with_key_data(jax.vmap(jax.vmap(loop.init, (0, None)), (None, 0))),

@@ -132,3 +132,18 @@ def fixed_gains_buffer(seed, filled=3, datasets=4, m=5, tau=0.3):
     eta_now = np.array([-0.3, -0.2]) + 0.1 * (filled - 1) + 0.05
     tau_now = 0.9 * spread[(filled - 1) * m]
     return buffer, gains, jnp.asarray(eta_now)[None], jnp.asarray(tau_now)[None]
+
+
+def assert_run_arrays_finite(arrays, chooses_nu):
+    """Every array of an unswept run (``arrays.npz``) is finite, except the
+    IWCV curves of the scenarios that fix ``nu``: those are NaN, not computed.
+
+    ``chooses_nu``: ``[S]`` booleans, in the config's scenario order.
+    """
+    fixed = ~np.asarray(chooses_nu, bool)
+    for key, value in arrays.items():
+        if key.endswith(("/iwcv", "/iwcv_age")):
+            assert np.all(np.isnan(value[fixed])), key
+            assert np.all(np.isfinite(value[~fixed])), key
+        else:
+            assert np.all(np.isfinite(value)), key

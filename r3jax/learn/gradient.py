@@ -168,7 +168,7 @@ class Ascent(NamedTuple):
     stepped: Any  # the learner's new parameters, as ``step`` returns them
     opt_state: Any  # the optimiser's state after the step
     nu: jax.Array  # [] flattening of the step
-    iwcv: jax.Array  # [G] IWCV curve over hp.nu_grid (computed in every mode)
+    iwcv: jax.Array  # [G] IWCV curve over hp.nu_grid (NaN where nu is fixed)
     ess: jax.Array  # [] effective sample size of the flattened weights w^nu
     grad_norm: jax.Array  # [] norm of the gradient in the stepped parameters
 
@@ -233,7 +233,13 @@ def ascend_with_iwcv(
             use,
         )
 
-    curve = jax.vmap(iwcv_score)(hp.nu_grid)
+    # NaN where nu is fixed; computed only where it is chosen when hp is not
+    # batched (r3jax.learn.loop.make_scenario_loop's improve_in_turn).
+    curve = jax.lax.cond(
+        hp.select_nu,
+        lambda: jax.vmap(iwcv_score)(hp.nu_grid),
+        lambda: jnp.full(hp.nu_grid.shape, jnp.nan, returns.dtype),
+    )
     nu = jnp.where(hp.select_nu, select_nu(curve, hp.nu_grid), hp.nu)
     stepped, opt_state, gradient = ascend(nu, use)
     return Ascent(

@@ -44,6 +44,7 @@ explore too, so ``J`` is the hyper-policy's expected return.
 """
 
 from collections.abc import Callable
+from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -195,21 +196,37 @@ def num_features(config) -> int:
     return jax.eval_shape(config.features, probe).shape[-1]
 
 
-def make_loop(config, improver: Improver) -> Loop:
-    """The loop's ``init``, ``update``, chunked ``run`` and whole ``train``.
+class Collected(NamedTuple):
+    """One iteration before the improver: what every scenario shares.
 
-    Args:
-      config: static configuration with ``task``, ``features``,
-        ``iterations``, ``episodes`` (``M``), ``steps`` (``N``) and
-        ``eval_episodes`` (:class:`r3jax.learn.r3.R3Config` has them).
-      improver: the learner's part (:class:`Improver`).
+    ``state`` holds ``D^1..D^L`` in its buffer and the next iteration's key;
+    ``metrics`` lacks only the improver's ``info``.
     """
+
+    state: TrainState
+    key: jax.Array  # the improver's key for this iteration
+    metrics: Metrics  # info is None
+
+
+class _Stages(NamedTuple):
+    """An iteration in three stages, so that scenarios can share the first and
+    the last while each group of them runs its own improver."""
+
+    init: Callable[[Improver, jax.Array, Any], TrainState]
+    collect: Callable[[TrainState, Any], Collected]
+    improve: Callable[[Improver, Collected, Any], tuple[GaussianPolicy, Any, Any]]
+    finish: Callable[[Collected, GaussianPolicy, Any, Any], tuple[TrainState, Metrics]]
+
+
+def _stages(config, explore) -> _Stages:
+    """The stages of :func:`make_loop`'s iteration (``explore``: the
+    improvers' :attr:`Improver.explore`, one for all)."""
     task, features = config.task, config.features
     num_sub, num_feat = task.num_subsystems, num_features(config)
     m, n = config.episodes, config.steps
     capacity = config.iterations * m
 
-    def init(key: jax.Array, hp) -> TrainState:
+    def init(improver: Improver, key: jax.Array, hp) -> TrainState:
         key_policy, key_eval, key_run = jax.random.split(key, 3)
         dtype = hp.init_sigma.dtype
         low = jnp.broadcast_to(hp.init_k_low, (num_sub, num_feat))
@@ -225,7 +242,7 @@ def make_loop(config, improver: Improver) -> Loop:
             eval_key=key_eval,
         )
 
-    def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
+    def collect_stage(state: TrainState, hp) -> Collected:
         key, key_collect, key_improve = jax.random.split(state.key, 3)
         policy = state.policy
 
@@ -244,7 +261,7 @@ def make_loop(config, improver: Improver) -> Loop:
         first_states, noise = jax.tree.map(
             lambda a, b: jnp.concatenate([a, b]), starts_collect, starts_eval
         )
-        if improver.explore is None:
+        if explore is None:
             exploration, acting, policy_axis = None, policy, None
         else:
             # Each episode draws its own policy; the evaluation's draws are
@@ -257,7 +274,7 @@ def make_loop(config, improver: Improver) -> Loop:
                     ),
                 ]
             )
-            drawn = jax.vmap(improver.explore, (0, None, None, None))(
+            drawn = jax.vmap(explore, (0, None, None, None))(
                 keys, policy, state.learner, hp
             )
             exploration = jax.tree.map(lambda x: x[:m], drawn)
@@ -279,9 +296,6 @@ def make_loop(config, improver: Improver) -> Loop:
 
         num_eval, dtype = config.eval_episodes, evaluated.returns.dtype
         total = jnp.sum(evaluated.returns, axis=1)  # [E]
-        policy_next, learner, info = improver.improve(
-            key_improve, buffer, policy, state.learner, hp
-        )
         metrics = Metrics(
             expected_return=jnp.mean(evaluated.returns, axis=0),
             expected_return_se=jnp.std(total, ddof=min(1, num_eval - 1))
@@ -291,17 +305,43 @@ def make_loop(config, improver: Improver) -> Loop:
             eval_completed=jnp.mean(evaluated.completed.astype(dtype)),
             k=policy.k,
             sigma=policy.sigma,
-            info=info,
+            info=None,
         )
-        next_state = TrainState(
-            policy=policy_next,
-            learner=learner,
-            buffer=buffer,
-            iteration=state.iteration + 1,
-            key=key,
-            eval_key=state.eval_key,
+        return Collected(state._replace(buffer=buffer, key=key), key_improve, metrics)
+
+    def improve_stage(improver: Improver, collected: Collected, hp):
+        state = collected.state
+        return improver.improve(
+            collected.key, state.buffer, state.policy, state.learner, hp
         )
-        return next_state, metrics
+
+    def finish(collected: Collected, policy_next, learner, info):
+        state = collected.state
+        next_state = state._replace(
+            policy=policy_next, learner=learner, iteration=state.iteration + 1
+        )
+        return next_state, collected.metrics._replace(info=info)
+
+    return _Stages(init, collect_stage, improve_stage, finish)
+
+
+def make_loop(config, improver: Improver) -> Loop:
+    """The loop's ``init``, ``update``, chunked ``run`` and whole ``train``.
+
+    Args:
+      config: static configuration with ``task``, ``features``,
+        ``iterations``, ``episodes`` (``M``), ``steps`` (``N``) and
+        ``eval_episodes`` (:class:`r3jax.learn.r3.R3Config` has them).
+      improver: the learner's part (:class:`Improver`).
+    """
+    stages = _stages(config, improver.explore)
+
+    def init(key: jax.Array, hp) -> TrainState:
+        return stages.init(improver, key, hp)
+
+    def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
+        collected = stages.collect(state, hp)
+        return stages.finish(collected, *stages.improve(improver, collected, hp))
 
     def run(state: TrainState, hp, num_iterations: int):
         """``num_iterations`` updates in one ``lax.scan`` (a chunk of a run)."""
@@ -316,12 +356,86 @@ def make_loop(config, improver: Improver) -> Loop:
     return Loop(init, update, run, train)
 
 
+class ScenarioLoop(NamedTuple):
+    """Every scenario and trial of a learner as one program.
+
+    ``init(keys [T], hp [S, ...]) -> TrainState [S, T, ...]``: every scenario
+    starts each trial from the same key (common random numbers);
+    ``run(state, hp, n) -> (state, Metrics [S, T, n, ...])``, ``n`` iterations
+    (a chunk of a run); ``train(keys, hp)`` the whole run.
+    """
+
+    init: Callable[[jax.Array, Any], TrainState]
+    run: Callable[[TrainState, Any, int], tuple[TrainState, Metrics]]
+    train: Callable[[jax.Array, Any], tuple[TrainState, Metrics]]
+
+
+def _over_scenarios(function):
+    """``function(x, hp)`` over trials (``x``'s axis 0, ``hp`` shared) inside
+    scenarios (both axis 0)."""
+    return jax.vmap(jax.vmap(function, (0, None)))
+
+
+def make_scenario_loop(
+    config, improver: Improver, *, improve_in_turn: bool = False
+) -> ScenarioLoop:
+    """:func:`make_loop` over scenarios ``[S]`` and trials ``[T]`` at once.
+
+    With ``improve_in_turn`` off this is ``jax.vmap`` over scenarios of
+    ``jax.vmap`` over trials of :func:`make_loop`'s functions. With it on,
+    collection, the buffer and the evaluation still run for every scenario
+    at once, but the improver runs for one scenario after another
+    (``lax.map``), each over all trials. Its hyper-parameters are then not
+    batched, so a ``lax.cond`` on one of them skips the branch not taken
+    instead of computing both and selecting: R^3's improver computes the
+    IWCV curve only where ``hp.select_nu`` holds, so NIW and IW beside R^3
+    no longer pay for it (docs/design.md, D22). The numbers are the same
+    either way, up to float rounding.
+
+    Args:
+      config: the static configuration, as for :func:`make_loop`.
+      improver: the learner's part (:class:`Improver`).
+      improve_in_turn: run the improver scenario by scenario (static).
+    """
+    stages = _stages(config, improver.explore)
+
+    def init(keys: jax.Array, hp) -> TrainState:
+        per_scenario = jax.vmap(partial(stages.init, improver), (0, None))
+        return jax.vmap(per_scenario, (None, 0))(keys, hp)
+
+    def improve(collected: Collected, hp):
+        per_trial = jax.vmap(partial(stages.improve, improver), (0, None))
+        if improve_in_turn:
+            return jax.lax.map(lambda args: per_trial(*args), (collected, hp))
+        return jax.vmap(per_trial)(collected, hp)
+
+    def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
+        collected = _over_scenarios(stages.collect)(state, hp)
+        improved = improve(collected, hp)
+        return jax.vmap(jax.vmap(stages.finish))(collected, *improved)
+
+    def run(state: TrainState, hp, num_iterations: int):
+        state, metrics = jax.lax.scan(
+            lambda s, _: update(s, hp), state, None, length=num_iterations
+        )
+        # [n, S, T, ...] -> [S, T, n, ...], as vmap over scan stacks them.
+        return state, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), metrics)
+
+    def train(keys: jax.Array, hp) -> tuple[TrainState, Metrics]:
+        return run(init(keys, hp), hp, config.iterations)
+
+    return ScenarioLoop(init, run, train)
+
+
 __all__ = [
+    "Collected",
     "Improver",
     "Loop",
     "Metrics",
+    "ScenarioLoop",
     "TrainState",
     "make_loop",
+    "make_scenario_loop",
     "record_dataset",
     "summarise_dataset",
 ]

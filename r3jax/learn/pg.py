@@ -118,7 +118,7 @@ class PGInfo(NamedTuple):
     """What the PG improver reports on each update ``theta_L -> theta_{L+1}``."""
 
     nu: jax.Array  # [A] flattening parameter of the step
-    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (computed in every mode)
+    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (NaN where nu is fixed)
     ess: jax.Array  # [A] effective sample size of the flattened weights w^nu
     grad_norm: jax.Array  # [A] norm of the gradient in (k, log sigma)
 

@@ -102,7 +102,7 @@ class PGPEInfo(NamedTuple):
     """What the PGPE improver reports on each update ``rho_L -> rho_{L+1}``."""
 
     nu: jax.Array  # [A] flattening parameter of the step
-    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (computed in every mode)
+    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid (NaN where nu is fixed)
     ess: jax.Array  # [A] effective sample size of the flattened weights w^nu
     grad_norm: jax.Array  # [A] norm of the gradient in (eta, log tau)
     tau: jax.Array  # [A, b] the hyper-policy's tau after the step

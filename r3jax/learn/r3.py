@@ -81,8 +81,10 @@ class R3Config:
         [1]``) is R^3.
       iwcv: compute the IWCV scores. ``False`` serves programs whose every
         scenario fixes ``nu`` (``hp.select_nu`` false): the improver then skips
-        IWCV and the fold draw and reports zero scores; a scenario that would
-        choose ``nu`` gets ``hp.nu`` instead.
+        IWCV and the fold draw and reports NaN scores (not computed); a
+        scenario that would choose ``nu`` gets ``hp.nu`` instead. With it on,
+        a scenario that fixes ``nu`` skips IWCV too where its ``hp`` is not
+        batched (``lax.cond``; :func:`r3jax.learn.loop.make_scenario_loop`).
     """
 
     task: Task
@@ -207,8 +209,8 @@ class R3Info(NamedTuple):
 
     nu: jax.Array  # [A] flattening parameter used for theta_{L+1} (R3-age: nu0)
     rho: jax.Array  # [A] R3-age's decay across datasets (1 for R3, NIW, IW, ...)
-    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid at the argmax rho (every mode)
-    iwcv_age: jax.Array  # [A, G, R] IWCV scores over nu_grid x age_grid
+    iwcv: jax.Array  # [A, G] IWCV curve over nu_grid at the argmax rho (NaN: nu fixed)
+    iwcv_age: jax.Array  # [A, G, R] IWCV scores over nu_grid x age_grid (NaN: fixed)
     ess: jax.Array  # [A] effective sample size of the flattened weights w^nu
     em_ess: jax.Array  # [A] effective sample size of the regression weights R' w^nu
 
@@ -478,19 +480,25 @@ def r3_improver(config: R3Config) -> Improver:
             hp.nu_grid[:, None, None], hp.age_grid[None, :, None], data.ages
         )
         num_nu, num_rho, slots = candidates.shape
-        if config.iwcv:
-            scores = iwcv_curve(
-                config,
-                data,
-                candidates.reshape(num_nu * num_rho, slots),
-                hp.sigma_floor,
-            ).reshape(num_nu, num_rho)
-            nu0, rho, column = select_nu_and_rho(scores, hp.nu_grid, hp.age_grid)
-            nu0 = jnp.where(hp.select_nu, nu0, hp.nu)
-            rho = jnp.where(hp.select_nu, rho, hp.age_decay)
-        else:  # every scenario of the program fixes nu (R3Config.iwcv)
-            scores = jnp.zeros((num_nu, num_rho), data.log_w.dtype)
-            nu0, rho, column = hp.nu, hp.age_decay, 0
+        # With R3Config.iwcv off no scenario chooses; where hp is not batched
+        # (make_scenario_loop's improve_in_turn) the cond skips the scenarios
+        # that fix nu, and under vmap it selects: NaN scores, either way.
+        select = hp.select_nu & config.iwcv
+
+        def curve():
+            flat = candidates.reshape(num_nu * num_rho, slots)
+            scores = iwcv_curve(config, data, flat, hp.sigma_floor)
+            return scores.reshape(num_nu, num_rho)
+
+        def not_computed():
+            return jnp.full((num_nu, num_rho), jnp.nan, data.log_w.dtype)
+
+        scores = (
+            jax.lax.cond(select, curve, not_computed) if config.iwcv else not_computed()
+        )
+        nu0, rho, column = select_nu_and_rho(scores, hp.nu_grid, hp.age_grid)
+        nu0 = jnp.where(select, nu0, hp.nu)
+        rho = jnp.where(select, rho, hp.age_decay)
         nu = dataset_flattening(nu0, rho, data.ages)
         k_next, sigma_next, ess, em_ess = refit(data, nu, hp.sigma_floor)
         info = R3Info(nu0, rho, scores[:, column], scores, ess, em_ess)

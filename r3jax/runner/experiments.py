@@ -198,13 +198,34 @@ def timed_call(
     return out, compiled, compile_seconds, run_seconds
 
 
-def over_points(function, swept: bool, in_axes):
+def over_points(function, swept: bool, in_axes, num_points: int | None = None):
     """``function`` vmapped over a leading sweep-point axis, when there is one.
 
     Without a sweep the program has no point axis at all, so an unswept run
-    is exactly the program it was before sweeps existed.
+    is exactly the program it was before sweeps existed. ``num_points`` is
+    needed when no argument has the axis (every leaf shared,
+    :func:`shared_across_points`).
     """
-    return jax.vmap(function, in_axes) if swept else function
+    return jax.vmap(function, in_axes, axis_size=num_points) if swept else function
+
+
+def shared_across_points(stacked) -> tuple[Any, Any]:
+    """``(tree, in_axes)`` for :func:`over_points` of a point-stacked pytree.
+
+    A leaf equal at every point (the sweep did not touch it) is unstacked,
+    its ``in_axes`` entry ``None``; the others keep their point axis
+    (``0``). Under the ``vmap`` over points a shared leaf then stays
+    unbatched, so that a ``lax.cond`` on it (R^3's ``select_nu``) still
+    branches instead of computing both sides.
+    """
+    leaves, treedef = jax.tree.flatten(stacked)
+    tree, axes = [], []
+    for leaf in leaves:
+        values = np.asarray(leaf)
+        shared = values.shape[0] > 0 and bool(np.all(values == values[:1]))
+        tree.append(leaf[0] if shared else leaf)
+        axes.append(None if shared else 0)
+    return treedef.unflatten(tree), treedef.unflatten(axes)
 
 
 def trial_keys(config: BaseConfig, episodes: int) -> jax.Array:

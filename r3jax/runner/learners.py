@@ -20,9 +20,11 @@ R^3-basis has a family of its own because its features (the concatenation of
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from r3jax.core import features
 from r3jax.learn import pg, pgpe, r3, r3_basis
-from r3jax.learn.loop import Loop
+from r3jax.learn.loop import Improver, ScenarioLoop, make_scenario_loop
 from r3jax.runner.config import (
     IteratedConfig,
     optimizer_factory,
@@ -32,11 +34,11 @@ from r3jax.runner.config import (
 
 
 class Family(NamedTuple):
-    """How to build one family's loop and its scenarios' hyper-parameters."""
+    """How to build one family's improver and its scenarios' hyper-parameters."""
 
     name: str
     scenarios: tuple[str, ...]  # the fixed names it runs (and ``nu=<v>`` for r3)
-    loop: Callable[[IteratedConfig, r3.R3Config], Loop]
+    improver: Callable[[IteratedConfig, r3.R3Config], Improver]
     hyperparams: Callable[[IteratedConfig, Any, Any, str], Any]
 
 
@@ -74,8 +76,8 @@ def _r3_hyperparams(config, task, task_params, name) -> r3.Hyperparams:
     )
 
 
-def _r3_loop(config, static: r3.R3Config) -> Loop:
-    return r3.make_r3(static)
+def _r3_improver(config, static: r3.R3Config) -> Improver:
+    return r3.r3_improver(static)
 
 
 def _basis(config: IteratedConfig, task):
@@ -83,8 +85,8 @@ def _basis(config: IteratedConfig, task):
     return features.concatenate(config.feature_maps, task.obs_dim, task.num_subsystems)
 
 
-def _basis_loop(config, static: r3.R3Config) -> Loop:
-    return r3_basis.make_r3_basis(static, _basis(config, static.task)[1])
+def _basis_improver(config, static: r3.R3Config) -> Improver:
+    return r3_basis.r3_basis_improver(static, _basis(config, static.task)[1])
 
 
 def _basis_hyperparams(config, task, task_params, name) -> r3.Hyperparams:
@@ -111,24 +113,26 @@ def _optimizer(config: IteratedConfig):
     return optimizer_factory(optimizer_settings(config)[0])
 
 
-def _pg_loop(config, static: r3.R3Config) -> Loop:
-    return pg.make_pg(static, _optimizer(config))
+def _pg_improver(config, static: r3.R3Config) -> Improver:
+    return pg.pg_improver(static, _optimizer(config))
 
 
-def _pgpe_loop(config, static: r3.R3Config) -> Loop:
-    return pgpe.make_pgpe(static, _optimizer(config))
+def _pgpe_improver(config, static: r3.R3Config) -> Improver:
+    return pgpe.pgpe_improver(static, _optimizer(config))
 
 
 FAMILIES = (
     Family(
         "r3",
         ("NIW", "IW", "R3", "RWR", "AIW", "RWR-best", "R3-age"),
-        _r3_loop,
+        _r3_improver,
         _r3_hyperparams,
     ),
-    Family("basis", ("R3-basis",), _basis_loop, _basis_hyperparams),
-    Family("pg", ("PG", "AIW-PG"), _pg_loop, _gradient_hyperparams),
-    Family("pgpe", ("PGPE", "IW-PGPE", "AIW-PGPE"), _pgpe_loop, _gradient_hyperparams),
+    Family("basis", ("R3-basis",), _basis_improver, _basis_hyperparams),
+    Family("pg", ("PG", "AIW-PG"), _pg_improver, _gradient_hyperparams),
+    Family(
+        "pgpe", ("PGPE", "IW-PGPE", "AIW-PGPE"), _pgpe_improver, _gradient_hyperparams
+    ),
 )
 
 
@@ -169,4 +173,24 @@ def static_config(config: IteratedConfig, task, episodes: int, family: Family):
         eval_episodes=config.eval_episodes,
         nu_grid_size=len(config.nu_grid),
         age_grid_size=age_grid_size(config) if family.name == "r3" else 1,
+    )
+
+
+def family_loop(
+    config: IteratedConfig, static: r3.R3Config, family: Family, select_nu
+) -> ScenarioLoop:
+    """One family's program over its scenarios; ``select_nu [S]`` says which
+    choose ``nu`` by IWCV.
+
+    When some do and some fix it (R^3 beside NIW and IW), the improver runs
+    scenario by scenario, so that only those that choose compute IWCV
+    (:func:`r3jax.learn.loop.make_scenario_loop`); the others' ``iwcv``
+    metrics are NaN. Otherwise every scenario computes the same work, and
+    they run side by side.
+    """
+    select = np.asarray(select_nu, bool)
+    return make_scenario_loop(
+        static,
+        family.improver(config, static),
+        improve_in_turn=bool(select.any() and not select.all()),
     )

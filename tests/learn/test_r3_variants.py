@@ -249,8 +249,13 @@ def test_degenerate_buffers_give_finite_policies(improve_jit, case, name):
     buffer, policy = _degenerate(case)  # float32, where underflow bites
     hparams = SCENARIOS[name]
     new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hparams)
-    for leaf in jax.tree.leaves((new, info)):
+    for leaf in jax.tree.leaves(new):
         assert np.all(np.isfinite(leaf)), case
+    for field, leaf in info._asdict().items():
+        if field.startswith("iwcv") and not hparams.select_nu:
+            assert np.all(np.isnan(leaf)), (case, field)  # not computed
+        else:
+            assert np.all(np.isfinite(leaf)), (case, field)
     assert float(new.sigma[0]) >= FLOOR * (1 - 1e-6)
 
 

@@ -10,6 +10,7 @@ import json
 import numpy as np
 
 from r3jax.runner import cli
+from tests.conftest import assert_run_arrays_finite
 
 TINY_FIG9 = """\
 experiment: fig9
@@ -48,8 +49,7 @@ def test_tiny_r3_run_on_the_arm(tmp_path):
     assert arrays["M2/expected_return"].shape == (3, 2, 2, 2)
     assert arrays["M2/k"].shape == (3, 2, 2, 2, 3)
     assert arrays["M2/iwcv"].shape == (3, 2, 2, 2, 3)
-    for key, value in arrays.items():
-        assert np.all(np.isfinite(value)), key
+    assert_run_arrays_finite(arrays, [False, False, True])  # NIW, IW, R3
     # Returns are sums of non-positive rewards; the policy moved.
     assert np.all(arrays["M2/expected_return"] < 0)
     k = arrays["M2/k"]

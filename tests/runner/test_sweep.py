@@ -1,8 +1,10 @@
 """Sweep points: grid and zip, the bad inputs, and per-point configs."""
 
+import numpy as np
 import pytest
 
 from r3jax.runner.config import ConfigError, load
+from r3jax.runner.experiments import over_points, shared_across_points
 from r3jax.runner.sweep import point_config, sweep_points
 
 
@@ -139,3 +141,24 @@ def test_best_n_sweeps_as_an_integer(tmp_path):
     )
     assert sweep_points(config) == ({"best_n": 3}, {"best_n": 10})
     assert point_config(config, {"best_n": 10}).best_n == 10
+
+
+def test_leaves_a_sweep_leaves_alone_are_shared_across_points():
+    stacked = {
+        "swept": np.array([[0.1, 0.2], [0.3, 0.2]]),  # one entry moves: kept
+        "same": np.array([[True, False], [True, False]]),
+        "nan": np.array([np.nan, np.nan]),  # NaN != NaN: kept, never wrong
+    }
+    tree, axes = shared_across_points(stacked)
+    assert axes == {"swept": 0, "same": None, "nan": 0}
+    np.testing.assert_array_equal(tree["same"], [True, False])
+    np.testing.assert_array_equal(tree["swept"], stacked["swept"])
+    # vmapped with these axes, every point sees what the stacked tree gave it,
+    # even where no leaf keeps the axis (axis_size).
+    seen = over_points(lambda t: t, True, (axes,), 2)(tree)
+    for key, value in stacked.items():
+        np.testing.assert_array_equal(seen[key], value)
+    only_shared = {"same": stacked["same"]}
+    tree, axes = shared_across_points(only_shared)
+    seen = over_points(lambda t: t, True, (axes,), 2)(tree)
+    np.testing.assert_array_equal(seen["same"], stacked["same"])

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from r3jax.runner import cli
+from tests.conftest import assert_run_arrays_finite
 from tests.runner.test_cli import PNG_MAGIC, REPO
 
 ITERATED = """\
@@ -136,8 +137,7 @@ def test_a_user_task_by_import_path_runs_through_the_runner(tmp_path):
     assert summary["task"] == "experiments.finite_plate:FinitePlate"
     assert set(summary["return"]["5"]) == {"NIW", "IW", "R3", "RWR"}
     assert np.all(arrays["M5/eval_steps"] <= 20)
-    for value in arrays.values():
-        assert np.all(np.isfinite(value))
+    assert_run_arrays_finite(arrays, [False, False, True, False])  # NIW IW R3 RWR
 
 
 def test_rwr_best_and_r3_age_run_beside_r3_with_best_n_swept(tmp_path):

@@ -36,6 +36,7 @@ from r3jax.runner.experiments import (
     identity,
     over_points,
     sharded_trial_keys,
+    shared_across_points,
     stack,
     timed,
     timed_call,
@@ -101,19 +102,31 @@ def run_cell(config, task, points, episodes, report, mesh) -> CellResult:
             scenario_hyperparams(p.config, task, p.task_params, names) for p in points
         ]
         unique, inverse = distinct_points(per_point)
-        hp = place(stack(unique) if swept else unique[0], mesh, None)
+        hp, hp_axes = shared_across_points(stack(unique)) if swept else (unique[0], 0)
+        hp = place(hp, mesh, None)
         label = (
             f"{config.experiment} {cell_name(episodes)}"
             + (f" {family.name}" if len(present) > 1 else "")
             + f" ({len(unique)} point(s) x {len(names)} scenarios x "
             f"{config.trials} trials x {config.iterations} iterations)"
         )
-        loop = family.loop(
-            config, learners.static_config(config, task, episodes, family)
+        # Which scenarios choose nu by IWCV (at any point of a sweep).
+        select_nu = np.any(np.asarray(hp.select_nu).reshape(-1, len(names)), axis=0)
+        loop = learners.family_loop(
+            config,
+            learners.static_config(config, task, episodes, family),
+            family,
+            select_nu,
         )
         role = "train" if family.name == "r3" else f"train {family.name}"
         program = _Program(
-            loop, hp, keys, label, identity(config, task, episodes, role)
+            loop,
+            hp,
+            hp_axes,
+            len(unique),
+            keys,
+            label,
+            identity(config, task, episodes, role),
         )
         arrays, c_s, r_s = _run_family(config, program, swept, report, mesh)
         if swept:
@@ -163,8 +176,10 @@ def merge_scenarios(scenarios, parts: dict, axis: int) -> dict[str, np.ndarray]:
 class _Program(NamedTuple):
     """One family's program in a cell, before it is compiled."""
 
-    loop: Any  # r3jax.learn.loop.Loop
+    loop: Any  # r3jax.learn.loop.ScenarioLoop
     hp: Any  # [(P,) S, ...] hyper-parameters
+    hp_axes: Any  # their point axes: 0, or None for those a sweep shares
+    num_points: int  # P, the distinct points the family runs
     keys: jax.Array  # [T_padded, ...] raw trial key data, sharded
     label: str  # for progress reports
     identity: dict  # names the compiled program in the cache
@@ -174,17 +189,17 @@ def _run_family(config, program: _Program, swept, report, mesh):
     """Run one family's program on every point, scenario and trial: its arrays
     ``[(P,) S, T, ...]`` and the compile and run seconds."""
     loop, hp, keys, label = program.loop, program.hp, program.keys, program.label
+    hp_axes = program.hp_axes
     trial_axis = 2 if swept else 1
 
-    def batched(f, scenario_axes):
-        """``f`` over trials (inner; hp shared), scenarios, and sweep points."""
-        per_scenario = jax.vmap(jax.vmap(f, (0, None)), scenario_axes)
-        return over_points(per_scenario, swept, scenario_axes)
+    def batched(f, axes):
+        """``f`` of a :class:`ScenarioLoop` over the sweep points too."""
+        return over_points(f, swept, axes, program.num_points)
 
     chunk = config.chunk or config.iterations
     if chunk >= config.iterations:
         # Every scenario of a trial gets the same key (common random numbers).
-        train = with_key_data(batched(loop.train, (None, 0)))
+        train = with_key_data(batched(loop.train, (None, hp_axes)))
         (state, metrics), _, compile_s, run_s = timed_call(
             train,
             (keys, hp),
@@ -198,7 +213,7 @@ def _run_family(config, program: _Program, swept, report, mesh):
         # the shardings it was compiled for.
         by_trial = trial_sharding(mesh, axis=trial_axis)
         init = jax.jit(
-            with_key_data(batched(loop.init, (None, 0))), out_shardings=by_trial
+            with_key_data(batched(loop.init, (None, hp_axes))), out_shardings=by_trial
         )
         state, _ = timed(label, "init", lambda: jax.block_until_ready(init(keys, hp)))
         compile_s = run_s = 0.0
@@ -206,7 +221,7 @@ def _run_family(config, program: _Program, swept, report, mesh):
         while done < config.iterations:
             size = min(chunk, config.iterations - done)
             if size not in compiled:
-                run = batched(lambda s, h, n=size: loop.run(s, h, n), (0, 0))
+                run = batched(lambda s, h, n=size: loop.run(s, h, n), (0, hp_axes))
                 (state, part), compiled[size], c_s, r_s = timed_call(
                     run,
                     (state, hp),

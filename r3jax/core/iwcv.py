@@ -165,25 +165,19 @@ def _self_normalised(log_w, returns, use):
     return jnp.where(total > 0, mean, 0.0)
 
 
-def _fold_maxima(log_v, in_fold, fold_order=None):
+def _fold_maxima(log_v, in_fold):
     """Per-fold maxima ``[K]`` of ``log_v: [E]``, and each episode's own: ``[E]``.
 
-    Empty folds (and ``-inf`` entries) give 0, a harmless shift. With
-    ``fold_order`` (``[K, E/K]``, the episodes of each fold), ``log_v`` must
-    be ``-inf`` wherever ``in_fold`` has no ``True``: the maxima are then
-    read by rows, the same numbers for a fifth of the work at ``K = 5``.
+    Empty folds (and ``-inf`` entries) give 0, a harmless shift.
     """
-    if fold_order is not None:
-        top = jnp.max(log_v[fold_order], axis=1)
-    else:
-        # Reduce along the minor (episode) axis of a [K, E] layout: much
-        # faster on the CPU than along the major axis of [E, K].
-        top = jnp.max(jnp.where(in_fold.T, log_v[None, :], -jnp.inf), axis=1)
+    # Reduce along the minor (episode) axis of a [K, E] layout: much faster on
+    # the CPU than along the major axis of [E, K].
+    top = jnp.max(jnp.where(in_fold.T, log_v[None, :], -jnp.inf), axis=1)
     top = jnp.where(jnp.isfinite(top), top, 0.0)
     return top, in_fold.astype(top.dtype) @ top
 
 
-def _held_out_fits(stats, log_c, in_fold, sigma_floor, fold_order=None):
+def _held_out_fits(stats, log_c, in_fold, sigma_floor):
     """AIW fits without each fold: ``k [K, b]``, ``sigma [K]``.
 
     Each fold's weighted statistics are summed once, normalised by the fold's
@@ -192,14 +186,11 @@ def _held_out_fits(stats, log_c, in_fold, sigma_floor, fold_order=None):
     is scale-free) and never under-flows a whole training set, and it costs
     ``O(E b^2)`` per ``nu`` instead of ``O(K E b^2)``.
     """
-    fold_top, own_top = _fold_maxima(log_c, in_fold, fold_order)  # [K], [E]
+    fold_top, own_top = _fold_maxima(log_c, in_fold)  # [K], [E]
     c = jnp.exp(log_c - own_top)  # [E]; 0 where log_c = -inf (masked out)
     weights = in_fold.T * c[None, :]  # [K, E]
     fold_sums = jax.tree.map(lambda x: jnp.tensordot(weights, x, axes=1), stats)
-    if fold_order is None:
-        nonempty = jnp.any(in_fold & jnp.isfinite(log_c)[:, None], axis=0)  # [K]
-    else:  # log_c is -inf outside in_fold (as _fold_maxima needs)
-        nonempty = jnp.any(jnp.isfinite(log_c[fold_order]), axis=1)
+    nonempty = jnp.any(in_fold & jnp.isfinite(log_c)[:, None], axis=0)  # [K]
     num_folds = fold_top.shape[0]
     others = ~jnp.eye(num_folds, dtype=bool) & nonempty[None, :]
     train_top = jnp.max(jnp.where(others, fold_top[None, :], -jnp.inf), axis=1)
@@ -209,18 +200,21 @@ def _held_out_fits(stats, log_c, in_fold, sigma_floor, fold_order=None):
     return jax.vmap(solve_weighted_stats, (0, None))(train_sums, sigma_floor)
 
 
-def _score(log_w, returns, in_fold, mask, normalizer, fold_order=None):
+def _score(log_w, returns, in_fold, mask, normalizer):
     """The IWCV score of one ``nu`` from validation log-weights ``log_w: [E]``."""
     if normalizer == "pooled":
         return _self_normalised(log_w, returns, mask)
-    fold_top, own_top = _fold_maxima(
-        jnp.where(mask, log_w, -jnp.inf), in_fold, fold_order
-    )
+    fold_top, own_top = _fold_maxima(jnp.where(mask, log_w, -jnp.inf), in_fold)
     w = jnp.where(mask, jnp.exp(log_w - own_top), 0.0)  # [E], scaled per fold
     weighted = (w * returns) @ in_fold  # [K]  sum_{d in k} R w / exp(top_k)
     count = jnp.sum(in_fold, axis=0)  # [K]
+    return _combine_folds(weighted, w @ in_fold, count, fold_top, normalizer)
+
+
+def _combine_folds(weighted, total, count, fold_top, normalizer):
+    """The score from each fold's ``sum R w`` and ``sum w`` (both scaled by
+    ``exp(-fold_top)``) and its validation count: ``[K]`` each."""
     if normalizer == "stable":
-        total = w @ in_fold
         per_fold = weighted / jnp.where(total > 0, total, 1.0)
         used = total > 0
     else:  # ordinary: (1 / n_k) sum R w, by its log magnitude to defer overflow
@@ -234,6 +228,76 @@ def _score(log_w, returns, in_fold, mask, normalizer, fold_order=None):
     used_count = jnp.sum(used)
     mean = jnp.sum(jnp.where(used, per_fold, 0.0)) / jnp.maximum(used_count, 1)
     return jnp.where(used_count > 0, mean, 0.0)
+
+
+def _fold_major_scores(
+    stats,
+    returns_fit,
+    returns_eval,
+    log_p_behaviour,
+    log_w_current,
+    mask,
+    nu_grid,
+    fold_order,
+    normalizer,
+    sigma_floor,
+):
+    """:func:`iwcv_scores_from_stats` in the layout ``[K, E/K]`` of
+    ``fold_order``: row ``k`` is fold ``k``'s episodes.
+
+    Every per-fold sum reads its own row instead of a one-hot ``[E, K]``
+    product, and each validation episode meets its fold's fit by
+    broadcasting, so a score costs ``O(E b^2)`` instead of ``O(K E b^2)``.
+    The arithmetic is the masked layout's; sums add up in another order, so
+    scores agree to float rounding, not bit for bit.
+    """
+
+    def rows(x):
+        return x[fold_order]
+
+    stats, mask = jax.tree.map(rows, stats), rows(mask)  # [K, n, ...], [K, n]
+    returns_fit, returns_eval = rows(returns_fit), rows(returns_eval)
+    log_p_behaviour, log_w_current = rows(log_p_behaviour), rows(log_w_current)
+    per_episode_nu = nu_grid.ndim == 2
+    if per_episode_nu:
+        nu_grid = nu_grid[:, fold_order]  # [G, K, n]
+    num_folds = fold_order.shape[0]
+    others = ~jnp.eye(num_folds, dtype=bool)
+
+    def row_maxima(log_v):
+        top = jnp.max(log_v, axis=1)  # [K]; -inf where a row is all masked
+        return jnp.where(jnp.isfinite(top), top, 0.0)
+
+    def score(nu):
+        log_c = jnp.where(
+            mask, log_em_weights(returns_fit, log_w_current, nu), -jnp.inf
+        )
+        fold_top = row_maxima(log_c)
+        c = jnp.exp(log_c - fold_top[:, None])  # [K, n]; 0 where masked out
+        fold_sums = jax.tree.map(lambda x: jnp.einsum("kn,kn...->k...", c, x), stats)
+        nonempty = jnp.any(jnp.isfinite(log_c), axis=1)
+        train = others & nonempty[None, :]
+        train_top = jnp.max(jnp.where(train, fold_top[None, :], -jnp.inf), axis=1)
+        train_top = jnp.where(jnp.isfinite(train_top), train_top, 0.0)
+        scale = jnp.where(train, jnp.exp(fold_top[None, :] - train_top[:, None]), 0.0)
+        train_sums = jax.tree.map(lambda x: jnp.tensordot(scale, x, axes=1), fold_sums)
+        k, sigma = jax.vmap(solve_weighted_stats, (0, None))(train_sums, sigma_floor)
+        # Fold k's episodes meet the fit without fold k; masked-out episodes
+        # get sigma = 1 only to keep their (unused) terms finite.
+        own_sigma = jnp.where(mask, sigma[:, None], 1.0)
+        log_lik = trajectory_log_likelihood(stats, k[:, None, :], own_sigma)
+        log_v = jnp.where(mask, log_lik - log_p_behaviour, -jnp.inf)
+        if normalizer == "pooled":
+            return _self_normalised(
+                log_v.reshape(-1), returns_eval.reshape(-1), mask.reshape(-1)
+            )
+        top = row_maxima(log_v)
+        w = jnp.where(mask, jnp.exp(log_v - top[:, None]), 0.0)
+        weighted = jnp.sum(w * returns_eval, axis=1)  # [K]
+        count = jnp.sum(mask, axis=1)
+        return _combine_folds(weighted, jnp.sum(w, axis=1), count, top, normalizer)
+
+    return jax.vmap(score)(nu_grid)
 
 
 def held_out_score(
@@ -287,15 +351,28 @@ def iwcv_scores_from_stats(
     candidate and episode); the other arguments are as in :func:`iwcv_scores`.
     ``fold_order``: optionally ``[K, E/K]``, the episodes of each fold as
     ``fold_ids`` has them (every fold holding ``E/K``, e.g.
-    :func:`blocked_fold_order`); the per-fold maxima are then read by rows
-    instead of masking all ``E`` episodes once per fold: the same scores,
-    bit for bit, for less work (benchmarks/README.md, "Where the run phase
-    goes").
+    :func:`blocked_fold_order`); every per-fold sum then reads the fold's
+    own row instead of a one-hot ``[E, K]`` product over all ``E``
+    episodes: the same scores to float rounding, for a fifth of the work at
+    ``K = 5`` (benchmarks/README.md, "Where the run phase goes").
     """
     if normalizer not in NORMALIZERS:
         raise ValueError(f"normalizer must be one of {NORMALIZERS}, got {normalizer!r}")
     if mask is None:
         mask = jnp.ones(returns_fit.shape, bool)
+    if fold_order is not None:
+        return _fold_major_scores(
+            stats,
+            returns_fit,
+            returns_eval,
+            log_p_behaviour,
+            log_w_current,
+            mask,
+            jnp.asarray(nu_grid),
+            fold_order,
+            normalizer,
+            sigma_floor,
+        )
     in_fold = mask[:, None] & (fold_ids[:, None] == jnp.arange(num_folds))  # [E, K]
     dtype = stats.sq.dtype
 
@@ -303,19 +380,14 @@ def iwcv_scores_from_stats(
         log_c = jnp.where(
             mask, log_em_weights(returns_fit, log_w_current, nu), -jnp.inf
         )
-        k, sigma = _held_out_fits(stats, log_c, in_fold, sigma_floor, fold_order)
+        k, sigma = _held_out_fits(stats, log_c, in_fold, sigma_floor)
         # Every episode is validated by the fit that did not see it; masked-out
         # episodes get sigma = 1 only to keep their (unused) terms finite.
         own = in_fold.astype(dtype)
         own_sigma = jnp.where(mask, own @ sigma, 1.0)
         log_lik = trajectory_log_likelihood(stats, own @ k, own_sigma)
         return _score(
-            log_lik - log_p_behaviour,
-            returns_eval,
-            in_fold,
-            mask,
-            normalizer,
-            fold_order,
+            log_lik - log_p_behaviour, returns_eval, in_fold, mask, normalizer
         )
 
     return jax.vmap(score)(nu_grid)

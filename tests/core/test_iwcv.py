@@ -169,7 +169,7 @@ def test_blocked_folds_equal_stratified_folds_of_the_layout(datasets, m, k):
         )
 
 
-def test_blocked_fold_order_lists_each_fold_and_keeps_scores_bitwise():
+def test_blocked_fold_order_lists_each_fold():
     datasets, m, k = 6, 10, 5
     key = jax.random.key(4)
     folds = np.asarray(blocked_stratified_folds(key, datasets, m, k))
@@ -178,29 +178,56 @@ def test_blocked_fold_order_lists_each_fold_and_keeps_scores_bitwise():
     np.testing.assert_array_equal(np.sort(order.ravel()), np.arange(datasets * m))
     for fold in range(k):
         np.testing.assert_array_equal(folds[order[fold]], fold)
+
+
+@pytest.mark.parametrize("normalizer", ["pooled", "stable", "ordinary"])
+@pytest.mark.parametrize("per_episode_nu", [False, True])
+def test_fold_major_scores_match_reference(x64, normalizer, per_episode_nu):
+    # The loop's path: the folds of the buffer's layout, read row by row
+    # (fold_order), among randomly masked episodes.
+    datasets, m, k = 6, 10, 5
+    key = jax.random.key(4)
+    folds = np.asarray(blocked_stratified_folds(key, datasets, m, k))
+    order = blocked_fold_order(key, datasets, m, k)
     p = random_problem(seed=5, num_episodes=datasets * m)
-    stats = episode_stats(jnp.asarray(p["phi"]), jnp.asarray(p["actions"]))
-    mask = jnp.asarray(np.random.default_rng(1).random(datasets * m) < 0.6)
-    per_episode = [
-        jnp.asarray(p[name], jnp.float32)
-        for name in ("returns_fit", "returns_eval", "log_p_behaviour", "log_w")
-    ]
-    stats = jax.tree.map(lambda x: x.astype(jnp.float32), stats)
-    for normalizer in ("pooled", "stable", "ordinary"):
-        scores = [
-            iwcv_scores_from_stats(
-                stats,
-                *per_episode,
-                jnp.asarray(folds),
-                jnp.asarray(GRID, jnp.float32),
-                num_folds=k,
-                normalizer=normalizer,
-                mask=mask,
-                fold_order=fold_order,
-            )
-            for fold_order in (None, jnp.asarray(order))
-        ]
-        np.testing.assert_array_equal(scores[1], scores[0])
+    mask = np.random.default_rng(1).random(datasets * m) < 0.6
+    ages = datasets - 1 - np.arange(datasets * m) // m
+    grid = (
+        np.array([[nu0 * rho**age for age in ages] for nu0, rho in GRID_2D])
+        if per_episode_nu
+        else GRID
+    )
+    names = ("returns_fit", "returns_eval", "log_p_behaviour", "log_w")
+    expected = reference.iwcv_scores(
+        p["phi"],
+        p["actions"],
+        *(p[n] for n in names),
+        folds,
+        grid,
+        k,
+        normalizer,
+        mask,
+    )
+
+    def scores(mask, fold_order):
+        return iwcv_scores_from_stats(
+            episode_stats(jnp.asarray(p["phi"]), jnp.asarray(p["actions"])),
+            *(jnp.asarray(p[n]) for n in names),
+            jnp.asarray(folds),
+            jnp.asarray(grid),
+            num_folds=k,
+            normalizer=normalizer,
+            mask=jnp.asarray(mask),
+            fold_order=fold_order,
+        )
+
+    np.testing.assert_allclose(scores(mask, order), expected, rtol=1e-8)
+    # A fold with nothing left is not averaged in (the reference cannot say:
+    # it would divide by zero), as on the masked path.
+    emptied = mask & (folds != 3)
+    np.testing.assert_allclose(
+        scores(emptied, order), scores(emptied, None), rtol=1e-10
+    )
 
 
 def test_folds_reject_bad_layouts():

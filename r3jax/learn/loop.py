@@ -370,12 +370,6 @@ class ScenarioLoop(NamedTuple):
     train: Callable[[jax.Array, Any], tuple[TrainState, Metrics]]
 
 
-def _over_scenarios(function):
-    """``function(x, hp)`` over trials (``x``'s axis 0, ``hp`` shared) inside
-    scenarios (both axis 0)."""
-    return jax.vmap(jax.vmap(function, (0, None)))
-
-
 def make_scenario_loop(
     config, improver: Improver, *, improve_in_turn: bool = False
 ) -> ScenarioLoop:
@@ -410,7 +404,12 @@ def make_scenario_loop(
         return jax.vmap(per_trial)(collected, hp)
 
     def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
-        collected = _over_scenarios(stages.collect)(state, hp)
+        # Every scenario of a trial holds the trial's keys (init draws them
+        # from its key alone): read once, D^L's noise and the evaluation's
+        # draws are drawn once per trial instead of once per scenario.
+        shared = state._replace(key=state.key[0], eval_key=state.eval_key[0])
+        axes = TrainState(0, 0, 0, 0, key=None, eval_key=None)
+        collected = jax.vmap(jax.vmap(stages.collect, (0, None)), (axes, 0))(shared, hp)
         improved = improve(collected, hp)
         return jax.vmap(jax.vmap(stages.finish))(collected, *improved)
 

@@ -147,9 +147,8 @@ def curves_csv(config, cells: dict, points: list) -> str:
             if not header_written:
                 writer.writerow(["point", *keys, "M", *columns])
                 header_written = True
-            prefix = [i, *(_plain(point.values[k]) for k in keys), m]
-            for row in rows:
-                writer.writerow(prefix + [_plain(v) for v in row])
+            prefix = (i, *(_plain(point.values[k]) for k in keys), m)
+            writer.writerows(prefix + tuple(row) for row in rows)
     return out.getvalue()
 
 

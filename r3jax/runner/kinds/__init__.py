@@ -12,7 +12,8 @@ A kind module provides:
 * ``sweep_summary(config, summaries) -> dict`` and its keys ``SWEEP_KEYS``:
   what a sweep's summary says across its points;
 * ``TABLE_HEADER``, ``table_rows(summary_point, label)``: the terminal table;
-* ``csv_rows(config, arrays_point, m) -> (columns, rows)``: ``curves.csv``;
+* ``csv_rows(config, arrays_point, m) -> (columns, rows)``: ``curves.csv``,
+  each row a sequence of plain Python values (``int``, ``float``, ``str``);
 * ``panels(config, summary_point, trials)``, ``heat_maps(config, summaries)``,
   ``sweep_panels(config, summary, trials)``: the plots
   (:mod:`r3jax.runner.plots`).

@@ -380,7 +380,7 @@ def table_rows(summary_point: dict, label: str) -> list[str]:
     return rows
 
 
-def csv_rows(config, arrays_point: dict, m: int) -> tuple[list[str], list[list]]:
+def csv_rows(config, arrays_point: dict, m: int) -> tuple[list[str], list]:
     """Long-format rows of one point and cell: one per scenario, trial and
     iteration, with per-subsystem columns ``<name>_<a>`` of the fields the
     run's learner families report (NaN, or -1 for ``basis``, where a
@@ -394,16 +394,20 @@ def csv_rows(config, arrays_point: dict, m: int) -> tuple[list[str], list[list]]
     columns = ["scenario", "trial", "iteration", "expected_return_total"]
     columns += [f"{name}_{a}" for name in per_sub for a in range(num_a)]
     columns += list(scalar)
-    rows = []
-    for s, scenario in enumerate(config.scenarios):
-        for t in range(num_t):
-            for it in range(num_l):
-                row = [scenario, t, it + 1, returns[s, t, it].sum()]
-                for name in per_sub:
-                    row += list(arrays_point[name][s, t, it])
-                row += [arrays_point[name][s, t, it] for name in scalar]
-                rows.append(row)
-    return columns, rows
+    # Column by column (a 200-trial run has ~10^5 rows): scenario-major, then
+    # trial, then iteration, as plain Python values.
+    rows = num_s * num_t * num_l
+    values = [
+        [name for name in config.scenarios for _ in range(num_t * num_l)],
+        np.tile(np.repeat(np.arange(num_t), num_l), num_s).tolist(),
+        np.tile(np.arange(1, num_l + 1), num_s * num_t).tolist(),
+        returns.sum(axis=-1).reshape(rows).tolist(),
+    ]
+    for name in per_sub:
+        per_row = arrays_point[name].reshape(rows, num_a)
+        values += [per_row[:, a].tolist() for a in range(num_a)]
+    values += [arrays_point[name].reshape(rows).tolist() for name in scalar]
+    return columns, list(zip(*values, strict=True))
 
 
 def panels(config, summary_point: dict, trials: int) -> list[plots.Panel]:

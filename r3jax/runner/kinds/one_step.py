@@ -297,11 +297,10 @@ def csv_rows(config, arrays_point: dict, m: int) -> tuple[list[str], list[list]]
     rows = []
     for t in range(arrays_point["true_return"].shape[0]):
         for g, nu in enumerate(config.nu_grid):
-            rows.append(
-                [t, nu, arrays_point["true_return"][t, g]]
-                + [arrays_point[f"iwcv_{n}"][t, g] for n in NORMALIZERS]
-                + [arrays_point["nu_iwcv"][t]]
-            )
+            row = [arrays_point["true_return"][t, g]]
+            row += [arrays_point[f"iwcv_{n}"][t, g] for n in NORMALIZERS]
+            row.append(arrays_point["nu_iwcv"][t])
+            rows.append([t, nu, *(value.item() for value in row)])
     return columns, rows
 
 

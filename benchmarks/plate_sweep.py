@@ -12,7 +12,11 @@ nu grid, K = 5, 300 evaluation episodes), one subprocess each:
   ``numpy_r3.py``) over the same cells. Its figure is the NumPy compute
   alone (``numpy_seconds``): the baseline replays r3jax's random draws with
   JAX first, which a NumPy user would not do; its process wall time is kept
-  too (``numpy_process_s``).
+  too (``numpy_process_s``). Like r3jax, it computes IWCV scores only for the
+  scenario that chooses ``nu`` (R3); the baseline that scores NIW and IW too
+  (``numpy_sweep.py --score-fixed``, what both computed before r3jax skipped
+  that work) is timed beside it (``numpy_score_fixed_s`` and the ratios
+  ``numpy_score_fixed_over_r3jax_*``).
 
 The run phase is what the runner reports: each cell's ``run_seconds`` in the
 warm run's ``summary.json``, and the wall time during which any cell ran, from
@@ -108,10 +112,11 @@ class Sweep:
         shutil.rmtree(cache, ignore_errors=True)
         return cold, warm
 
-    def numpy(self) -> dict:
+    def numpy(self, score_fixed: bool = False) -> dict:
         command = python("benchmarks/numpy_sweep.py", CONFIG)
         for item in self.sets:
             command += ["--set", item]
+        command += ["--score-fixed"] if score_fixed else []
         done = run_process(command)
         reported = json.loads(done.stdout.strip().splitlines()[-1])
         return {"seconds": reported["numpy_seconds"], "process_seconds": done.seconds}
@@ -119,7 +124,7 @@ class Sweep:
 
 def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
     sets = (*QUICK, f"trials={trials}") if quick else (f"trials={trials}",)
-    records = {"cold": [], "warm": [], "numpy": []}
+    records = {"cold": [], "warm": [], "numpy": [], "numpy_score_fixed": []}
     with tempfile.TemporaryDirectory(prefix="r3jax-plate-sweep-") as tmp:
         sweep = Sweep(Path(tmp), sets)
 
@@ -129,11 +134,19 @@ def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
             records["warm"].append(warm)
             return cold["seconds"]
 
-        def numpy() -> float:
-            records["numpy"].append(sweep.numpy())
-            return records["numpy"][-1]["seconds"]
+        def numpy(score_fixed=False) -> float:
+            name = "numpy_score_fixed" if score_fixed else "numpy"
+            records[name].append(sweep.numpy(score_fixed))
+            return records[name][-1]["seconds"]
 
-        alternate({"r3jax": r3jax_pair, "numpy": numpy}, rounds)
+        alternate(
+            {
+                "r3jax": r3jax_pair,
+                "numpy": numpy,
+                "numpy_score_fixed": lambda: numpy(score_fixed=True),
+            },
+            rounds,
+        )
 
     def mid(name, *path):
         values = []
@@ -149,6 +162,7 @@ def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
         "r3jax_warm_s": mid("warm", "seconds"),
         "numpy_s": mid("numpy", "seconds"),
         "numpy_process_s": mid("numpy", "process_seconds"),
+        "numpy_score_fixed_s": mid("numpy_score_fixed", "seconds"),
         "run_phase_warm_s": mid("warm", "run_phase", "seconds"),
         "run_phase_cold_s": mid("cold", "run_phase", "seconds"),
         "floor_lean_s": lean["total"],
@@ -164,6 +178,10 @@ def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
                 )
     result["numpy_over_r3jax_cold"] = result["numpy_s"] / result["r3jax_cold_s"]
     result["numpy_over_r3jax_warm"] = result["numpy_s"] / result["r3jax_warm_s"]
+    for side in ("cold", "warm"):
+        result[f"numpy_score_fixed_over_r3jax_{side}"] = (
+            result["numpy_score_fixed_s"] / result[f"r3jax_{side}_s"]
+        )
     result["run_over_floor"] = result["run_phase_warm_s"] / lean["total"]
     return result
 
@@ -174,10 +192,13 @@ def print_table(results: dict) -> None:
         ("r3jax run, warm cache (process)", "r3jax_warm_s", "s"),
         ("NumPy baseline (its compute)", "numpy_s", "s"),
         ("NumPy baseline (process)", "numpy_process_s", "s"),
+        ("NumPy scoring fixed nu too", "numpy_score_fixed_s", "s"),
         ("r3jax run phase, warm (wall)", "run_phase_warm_s", "s"),
         ("floor of the work R^3 needs", "floor_lean_s", "s"),
         ("NumPy / r3jax, cold", "numpy_over_r3jax_cold", "x"),
         ("NumPy / r3jax, warm", "numpy_over_r3jax_warm", "x"),
+        ("NumPy scoring all / r3jax, cold", "numpy_score_fixed_over_r3jax_cold", "x"),
+        ("NumPy scoring all / r3jax, warm", "numpy_score_fixed_over_r3jax_warm", "x"),
         ("r3jax run phase / floor", "run_over_floor", "x"),
     )
     print(f"{'':34s}" + "".join(f"{f'T = {t}':>12s}" for t in results))
@@ -205,10 +226,12 @@ def main() -> None:
         for key in (
             "numpy_over_r3jax_cold",
             "numpy_over_r3jax_warm",
+            "numpy_score_fixed_over_r3jax_cold",
+            "numpy_score_fixed_over_r3jax_warm",
             "run_over_floor",
         ):
             line[f"{key}_{t}"] = result[key]
-        for key in ("r3jax_cold_s", "r3jax_warm_s", "numpy_s"):
+        for key in ("r3jax_cold_s", "r3jax_warm_s", "numpy_s", "numpy_score_fixed_s"):
             line[f"{key[:-2]}_{t}_s"] = result[key]
         line["trials"][str(t)] = result
     print(json.dumps(line))

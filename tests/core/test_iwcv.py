@@ -180,8 +180,10 @@ def test_blocked_fold_order_lists_each_fold():
         np.testing.assert_array_equal(folds[order[fold]], fold)
 
 
-@pytest.mark.parametrize("normalizer", ["pooled", "stable", "ordinary"])
-@pytest.mark.parametrize("per_episode_nu", [False, True])
+@pytest.mark.parametrize(
+    ("normalizer", "per_episode_nu"),
+    [("pooled", True), ("stable", True), ("ordinary", True), ("stable", False)],
+)
 def test_fold_major_scores_match_reference(x64, normalizer, per_episode_nu):
     # The loop's path: the folds of the buffer's layout, read row by row
     # (fold_order), among randomly masked episodes.

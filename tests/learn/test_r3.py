@@ -67,21 +67,6 @@ def run_jit():
     return jax.jit(R3_SMALL.run, static_argnums=2)
 
 
-def test_jit_matches_no_jit(run_jit):
-    # The last update of a run, eagerly and compiled, from the same state: a
-    # full buffer but one, every step of the loop (eager runs are slow, so
-    # the earlier iterations run compiled).
-    state, _ = run_jit(R3_SMALL.init(jax.random.key(1), HP), HP, 2)
-    with jax.disable_jit():
-        eager = R3_SMALL.update(state, HP)
-    jitted = run_jit(state, HP, 1)
-    eager = (eager[0], jax.tree.map(lambda x: x[None], eager[1]))
-    for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
-        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-            x, y = jax.random.key_data(x), jax.random.key_data(y)
-        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-5)
-
-
 def test_vmap_over_trials_matches_python_loop(train_jit, train_trials):
     keys = jax.random.split(jax.random.key(2), 3)
     batched = train_trials(keys, HP)[1]

@@ -31,7 +31,9 @@ def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("families")
     cache = str(tmp / "cache")
     mixed = ALL + f"scenarios: [{', '.join(SCENARIOS)}]\n" + SWEEP
-    alone = ALL + "scenarios: [NIW, R3]\n"
+    # The same sweep: R^3's family compiles to the same program as in the
+    # mixed run (one distinct point), so XLA's cache serves it.
+    alone = ALL + "scenarios: [NIW, R3]\n" + SWEEP
     return (
         _run(mixed, tmp, "mixed", cache=cache),
         _run(alone, tmp, "alone", cache=cache),
@@ -53,13 +55,10 @@ def test_families_do_not_disturb_each_other(runs):
     for s, name in enumerate(["NIW", "R3"]):
         where = SCENARIOS.index(name)
         for point in range(2):
-            np.testing.assert_array_equal(
-                mixed["M5/expected_return"][point, where],
-                alone["M5/expected_return"][s],
-            )
-            np.testing.assert_array_equal(
-                mixed["M5/nu"][point, where], alone["M5/nu"][s]
-            )
+            for key in ("M5/expected_return", "M5/nu"):
+                np.testing.assert_array_equal(
+                    mixed[key][point, where], alone[key][point, s]
+                )
 
 
 def test_the_learning_rate_moves_only_the_gradient_learners(runs):

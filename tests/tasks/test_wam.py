@@ -354,7 +354,8 @@ def test_step_shapes_no_nan_and_vmap_equals_loop(task, params):
     actions = jnp.array([[0.2, 0.1], [-10.0, 10.0]])  # the second is clipped
     reset = jax.jit(jax.vmap(task.reset, (0, None)))
     step = jax.jit(jax.vmap(task.step, (0, 0, None)))
-    states = step(reset(keys, params), actions, params)
+    starts = reset(keys, params)
+    states = step(starts, actions, params)
     assert isinstance(states, WamState)
     assert states.obs.shape == (2, 2, 3) and states.reward.shape == (2, 2)
     assert states.on_tray.shape == (2,) and states.on_tray.dtype == jnp.bool_
@@ -363,10 +364,11 @@ def test_step_shapes_no_nan_and_vmap_equals_loop(task, params):
     for leaf in jax.tree.leaves(states):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert not jnp.isnan(leaf).any()
-    # vmap equals a Python loop over the same keys (un-vmapped step).
+    # vmap equals a Python loop over the same starts (un-vmapped step).
     step_one = jax.jit(task.step)
     for i in range(2):
-        state = step_one(task.reset(keys[i], params), actions[i], params)
+        start = jax.tree.map(lambda x, i=i: x[i], starts)
+        state = step_one(start, actions[i], params)
         np.testing.assert_allclose(states.obs[i], state.obs, atol=1e-6)
         np.testing.assert_allclose(states.reward[i], state.reward, atol=1e-6)
     # Clipping: the second action's targets sit at the ends of the joint ranges.

@@ -44,9 +44,14 @@ def compare(config, r3jax_out, numpy_out) -> dict:
     j_a = r3jax_out["expected_return"][..., 0]
     j_b = numpy_out["expected_return"][..., 0]
     j_diff = np.abs(j_a - j_b)[agreed_before]
-    iwcv_rel = (
+    # Scenarios that fix nu compute no IWCV curve: NaN on both sides.
+    scored = np.isfinite(r3jax_out["iwcv"])
+    same_scored = np.array_equal(scored, np.isfinite(numpy_out["iwcv"]))
+    iwcv_rel = np.where(
+        scored,
         np.abs(r3jax_out["iwcv"] - numpy_out["iwcv"])
-        / np.maximum(np.abs(r3jax_out["iwcv"]), 1e-300)
+        / np.maximum(np.abs(r3jax_out["iwcv"]), 1e-300),
+        0.0,
     )[..., 0, :][agreed_before]
     disagreements = []
     eps = np.finfo(np.float64).eps
@@ -78,6 +83,7 @@ def compare(config, r3jax_out, numpy_out) -> dict:
         "j_max_abs_diff": float(j_diff.max()),
         "j_compared": int(j_diff.size),
         "iwcv_max_rel_diff": float(iwcv_rel.max()),
+        "iwcv_scored_alike": same_scored,
         "first_disagreements": disagreements[:10],
         "disagreements": len(disagreements),
     }
@@ -102,13 +108,16 @@ def main() -> None:
             cells[f"M{m}"] = compare(config, ours.arrays, theirs)
     passed = all(
         c["j_max_abs_diff"] < J_TOLERANCE
+        and c["iwcv_scored_alike"]
         and all(d["within_tie_tolerance"] for d in c["first_disagreements"])
         for c in cells.values()
     )
     for name, cell in cells.items():
         print(
             f"{name}: nu equal {cell['nu_equal_fraction']:.4f}, max |dJ| "
-            f"{cell['j_max_abs_diff']:.2e}, {cell['disagreements']} disagreement(s)"
+            f"{cell['j_max_abs_diff']:.2e}, IWCV curves within "
+            f"{cell['iwcv_max_rel_diff']:.1e} (rel.), "
+            f"{cell['disagreements']} disagreement(s)"
         )
     print(f"tolerance {J_TOLERANCE:.0e} -> {'PASS' if passed else 'FAIL'}")
     print(json.dumps({"cells": cells, "j_tolerance": J_TOLERANCE, "passed": passed}))

@@ -191,6 +191,13 @@ def _held_out_fits(stats, log_c, in_fold, sigma_floor):
     weights = in_fold.T * c[None, :]  # [K, E]
     fold_sums = jax.tree.map(lambda x: jnp.tensordot(weights, x, axes=1), stats)
     nonempty = jnp.any(in_fold & jnp.isfinite(log_c)[:, None], axis=0)  # [K]
+    return _fits_without_each_fold(fold_sums, fold_top, nonempty, sigma_floor)
+
+
+def _fits_without_each_fold(fold_sums, fold_top, nonempty, sigma_floor):
+    """``k [K, b]``, ``sigma [K]`` from each fold's weighted sums (leaves
+    ``[K, ...]``, scaled by ``exp(-fold_top)``): fit ``k`` combines the other
+    non-empty folds' sums, rescaled to their common maximum."""
     num_folds = fold_top.shape[0]
     others = ~jnp.eye(num_folds, dtype=bool) & nonempty[None, :]
     train_top = jnp.max(jnp.where(others, fold_top[None, :], -jnp.inf), axis=1)
@@ -258,11 +265,8 @@ def _fold_major_scores(
     stats, mask = jax.tree.map(rows, stats), rows(mask)  # [K, n, ...], [K, n]
     returns_fit, returns_eval = rows(returns_fit), rows(returns_eval)
     log_p_behaviour, log_w_current = rows(log_p_behaviour), rows(log_w_current)
-    per_episode_nu = nu_grid.ndim == 2
-    if per_episode_nu:
+    if nu_grid.ndim == 2:  # one nu per candidate and episode
         nu_grid = nu_grid[:, fold_order]  # [G, K, n]
-    num_folds = fold_order.shape[0]
-    others = ~jnp.eye(num_folds, dtype=bool)
 
     def row_maxima(log_v):
         top = jnp.max(log_v, axis=1)  # [K]; -inf where a row is all masked
@@ -276,12 +280,7 @@ def _fold_major_scores(
         c = jnp.exp(log_c - fold_top[:, None])  # [K, n]; 0 where masked out
         fold_sums = jax.tree.map(lambda x: jnp.einsum("kn,kn...->k...", c, x), stats)
         nonempty = jnp.any(jnp.isfinite(log_c), axis=1)
-        train = others & nonempty[None, :]
-        train_top = jnp.max(jnp.where(train, fold_top[None, :], -jnp.inf), axis=1)
-        train_top = jnp.where(jnp.isfinite(train_top), train_top, 0.0)
-        scale = jnp.where(train, jnp.exp(fold_top[None, :] - train_top[:, None]), 0.0)
-        train_sums = jax.tree.map(lambda x: jnp.tensordot(scale, x, axes=1), fold_sums)
-        k, sigma = jax.vmap(solve_weighted_stats, (0, None))(train_sums, sigma_floor)
+        k, sigma = _fits_without_each_fold(fold_sums, fold_top, nonempty, sigma_floor)
         # Fold k's episodes meet the fit without fold k; masked-out episodes
         # get sigma = 1 only to keep their (unused) terms finite.
         own_sigma = jnp.where(mask, sigma[:, None], 1.0)

@@ -6,7 +6,9 @@ plain RWR with ``reuse`` off), and :func:`make_r3` / :func:`make_train` build
 its loop; :func:`r3_basis_improver` and :func:`make_r3_basis` are R^3-basis,
 where IWCV also chooses the feature map among those of
 :func:`r3jax.core.features.concatenate` (:mod:`r3jax.learn.r3_basis`). See
-:mod:`r3jax.learn.loop` for how to write an improver.
+:mod:`r3jax.learn.loop` for how to write an improver;
+:func:`make_scenario_loop` runs every scenario of a learner as one program,
+as the runner does.
 
 :mod:`r3jax.learn.pg` is an improver with an optax state, PG and AIW-PG
 (REINFORCE from sufficient statistics, ``nu`` by IWCV), and
@@ -20,8 +22,10 @@ from r3jax.learn.loop import (
     Improver,
     Loop,
     Metrics,
+    ScenarioLoop,
     TrainState,
     make_loop,
+    make_scenario_loop,
     record_dataset,
     summarise_dataset,
 )
@@ -53,6 +57,7 @@ __all__ = [
     "R3BasisInfo",
     "R3Config",
     "R3Info",
+    "ScenarioLoop",
     "TrainState",
     "collect",
     "basis_hyperparams",
@@ -62,6 +67,7 @@ __all__ = [
     "make_loop",
     "make_r3",
     "make_r3_basis",
+    "make_scenario_loop",
     "make_train",
     "r3_basis_improver",
     "r3_improver",

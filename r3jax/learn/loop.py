@@ -44,7 +44,6 @@ explore too, so ``J`` is the hyper-policy's expected return.
 """
 
 from collections.abc import Callable
-from functools import partial
 from typing import Any, NamedTuple
 
 import jax
@@ -197,7 +196,8 @@ def num_features(config) -> int:
 
 
 class Collected(NamedTuple):
-    """One iteration before the improver: what every scenario shares.
+    """One iteration up to the improver: ``D^L`` collected and buffered, and
+    ``J(theta_L)`` estimated.
 
     ``state`` holds ``D^1..D^L`` in its buffer and the next iteration's key;
     ``metrics`` lacks only the improver's ``info``.
@@ -209,24 +209,24 @@ class Collected(NamedTuple):
 
 
 class _Stages(NamedTuple):
-    """An iteration in three stages, so that scenarios can share the first and
-    the last while each group of them runs its own improver."""
+    """An iteration in stages, so that :func:`make_scenario_loop` can batch
+    the improver otherwise than collection and evaluation."""
 
-    init: Callable[[Improver, jax.Array, Any], TrainState]
+    init: Callable[[jax.Array, Any], TrainState]
     collect: Callable[[TrainState, Any], Collected]
-    improve: Callable[[Improver, Collected, Any], tuple[GaussianPolicy, Any, Any]]
+    improve: Callable[[Collected, Any], tuple[GaussianPolicy, Any, Any]]
     finish: Callable[[Collected, GaussianPolicy, Any, Any], tuple[TrainState, Metrics]]
 
 
-def _stages(config, explore) -> _Stages:
-    """The stages of :func:`make_loop`'s iteration (``explore``: the
-    improvers' :attr:`Improver.explore`, one for all)."""
+def _stages(config, improver: Improver) -> _Stages:
+    """The stages of :func:`make_loop`'s iteration."""
+    explore = improver.explore
     task, features = config.task, config.features
     num_sub, num_feat = task.num_subsystems, num_features(config)
     m, n = config.episodes, config.steps
     capacity = config.iterations * m
 
-    def init(improver: Improver, key: jax.Array, hp) -> TrainState:
+    def init(key: jax.Array, hp) -> TrainState:
         key_policy, key_eval, key_run = jax.random.split(key, 3)
         dtype = hp.init_sigma.dtype
         low = jnp.broadcast_to(hp.init_k_low, (num_sub, num_feat))
@@ -309,7 +309,7 @@ def _stages(config, explore) -> _Stages:
         )
         return Collected(state._replace(buffer=buffer, key=key), key_improve, metrics)
 
-    def improve_stage(improver: Improver, collected: Collected, hp):
+    def improve_stage(collected: Collected, hp):
         state = collected.state
         return improver.improve(
             collected.key, state.buffer, state.policy, state.learner, hp
@@ -334,14 +334,11 @@ def make_loop(config, improver: Improver) -> Loop:
         ``eval_episodes`` (:class:`r3jax.learn.r3.R3Config` has them).
       improver: the learner's part (:class:`Improver`).
     """
-    stages = _stages(config, improver.explore)
-
-    def init(key: jax.Array, hp) -> TrainState:
-        return stages.init(improver, key, hp)
+    stages = _stages(config, improver)
 
     def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
         collected = stages.collect(state, hp)
-        return stages.finish(collected, *stages.improve(improver, collected, hp))
+        return stages.finish(collected, *stages.improve(collected, hp))
 
     def run(state: TrainState, hp, num_iterations: int):
         """``num_iterations`` updates in one ``lax.scan`` (a chunk of a run)."""
@@ -351,9 +348,9 @@ def make_loop(config, improver: Improver) -> Loop:
 
     def train(key: jax.Array, hp) -> tuple[TrainState, Metrics]:
         """The whole run of ``config.iterations`` iterations."""
-        return run(init(key, hp), hp, config.iterations)
+        return run(stages.init(key, hp), hp, config.iterations)
 
-    return Loop(init, update, run, train)
+    return Loop(stages.init, update, run, train)
 
 
 class ScenarioLoop(NamedTuple):
@@ -391,14 +388,13 @@ def make_scenario_loop(
       improver: the learner's part (:class:`Improver`).
       improve_in_turn: run the improver scenario by scenario (static).
     """
-    stages = _stages(config, improver.explore)
+    stages = _stages(config, improver)
 
     def init(keys: jax.Array, hp) -> TrainState:
-        per_scenario = jax.vmap(partial(stages.init, improver), (0, None))
-        return jax.vmap(per_scenario, (None, 0))(keys, hp)
+        return jax.vmap(jax.vmap(stages.init, (0, None)), (None, 0))(keys, hp)
 
     def improve(collected: Collected, hp):
-        per_trial = jax.vmap(partial(stages.improve, improver), (0, None))
+        per_trial = jax.vmap(stages.improve, (0, None))
         if improve_in_turn:
             return jax.lax.map(lambda args: per_trial(*args), (collected, hp))
         return jax.vmap(per_trial)(collected, hp)

@@ -102,6 +102,8 @@ def run_cell(config, task, points, episodes, report, mesh) -> CellResult:
             scenario_hyperparams(p.config, task, p.task_params, names) for p in points
         ]
         unique, inverse = distinct_points(per_point)
+        # Which scenarios choose nu by IWCV (at any point of a sweep).
+        select_nu = np.any([np.asarray(tree.select_nu) for tree in unique], axis=0)
         hp, hp_axes = shared_across_points(stack(unique)) if swept else (unique[0], 0)
         hp = place(hp, mesh, None)
         label = (
@@ -110,8 +112,6 @@ def run_cell(config, task, points, episodes, report, mesh) -> CellResult:
             + f" ({len(unique)} point(s) x {len(names)} scenarios x "
             f"{config.trials} trials x {config.iterations} iterations)"
         )
-        # Which scenarios choose nu by IWCV (at any point of a sweep).
-        select_nu = np.any(np.asarray(hp.select_nu).reshape(-1, len(names)), axis=0)
         loop = learners.family_loop(
             config,
             learners.static_config(config, task, episodes, family),

@@ -17,6 +17,34 @@ from tests import reference
 r3jax.configure_cpu()
 
 
+#: The slowest test files (CPU seconds on the project's 2-core machine, from
+#: ``pytest --durations=0``), slowest first. pytest-xdist hands whole files to
+#: its workers in collection order (``--dist loadfile``), so collecting these
+#: first ends the run with short files on both workers instead of one long
+#: file on one. A file missing here only runs later.
+SLOW_FIRST = (
+    "tests/runner/test_cli.py",
+    "tests/tasks/test_wam.py",
+    "tests/runner/test_parallel.py",
+    "tests/learn/test_termination.py",
+    "tests/learn/test_r3_variants.py",
+    "tests/learn/test_r3.py",
+    "tests/core/test_iwcv.py",
+    "tests/runner/test_sweep_run.py",
+    "tests/learn/test_r3_basis.py",
+    "tests/test_import.py",
+    "tests/runner/test_families_run.py",
+    "tests/learn/test_pgpe.py",
+    "tests/learn/test_r3_wam.py",
+    "tests/learn/test_pg.py",
+)
+
+
+def pytest_collection_modifyitems(items):
+    rank = {path: i for i, path in enumerate(SLOW_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))
+
+
 @pytest.fixture
 def x64():
     """Run the test body with ``jax_enable_x64`` on (float64 everywhere)."""

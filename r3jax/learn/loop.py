@@ -41,6 +41,10 @@ explore too, so ``J`` is the hyper-policy's expected return.
 ``hp`` must carry the loop's own fields (``gamma``, ``init_k_low``,
 ``init_k_high``, ``init_sigma``, ``task_params``;
 :class:`r3jax.learn.r3.Hyperparams` has them).
+
+:func:`make_scenario_loop` runs several scenarios of one improver (their
+``hp`` stacked) as one program, the improver optionally one scenario at a
+time so that a ``lax.cond`` on ``hp`` branches (docs/design.md, D22).
 """
 
 from collections.abc import Callable
@@ -359,7 +363,9 @@ class ScenarioLoop(NamedTuple):
     ``init(keys [T], hp [S, ...]) -> TrainState [S, T, ...]``: every scenario
     starts each trial from the same key (common random numbers);
     ``run(state, hp, n) -> (state, Metrics [S, T, n, ...])``, ``n`` iterations
-    (a chunk of a run); ``train(keys, hp)`` the whole run.
+    (a chunk of a run), from a state of ``init`` or of an earlier ``run``: it
+    reads each trial's keys from scenario 0, since they are every scenario's;
+    ``train(keys, hp)`` the whole run.
     """
 
     init: Callable[[jax.Array, Any], TrainState]

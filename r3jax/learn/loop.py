@@ -410,7 +410,9 @@ def make_scenario_loop(
         # from its key alone): read once, D^L's noise and the evaluation's
         # draws are drawn once per trial instead of once per scenario.
         shared = state._replace(key=state.key[0], eval_key=state.eval_key[0])
-        axes = TrainState(0, 0, 0, 0, key=None, eval_key=None)
+        axes = TrainState(
+            policy=0, learner=0, buffer=0, iteration=0, key=None, eval_key=None
+        )
         collected = jax.vmap(jax.vmap(stages.collect, (0, None)), (axes, 0))(shared, hp)
         improved = improve(collected, hp)
         return jax.vmap(jax.vmap(stages.finish))(collected, *improved)

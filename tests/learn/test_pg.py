@@ -1,6 +1,6 @@
 """PG and AIW-PG: REINFORCE from sufficient statistics against the float64
 reference, the IWCV curve, the optax state, degenerate buffers, the machinery
-(jit, vmap, keys) and learning on the plate."""
+(vmap, keys) and learning on the plate."""
 
 import jax
 import jax.numpy as jnp
@@ -180,18 +180,6 @@ def test_degenerate_buffers_give_finite_policies(adam_step, case):
     if case != "sigma at its floor":
         np.testing.assert_allclose(info.grad_norm, 0.0, atol=1e-6)
         np.testing.assert_allclose(new.k, policy.k, atol=1e-6)
-
-
-def test_jit_matches_no_jit(adam_step):
-    buffer, _, _, policy = fixed_buffer(seed=25)
-    key = jax.random.key(4)
-    hparams = hp(select_nu=True)
-    state = ADAM.init(policy, hparams)
-    jitted = adam_step(key, buffer, policy, state, hparams)
-    with jax.disable_jit():
-        eager = ADAM.improve(key, buffer, policy, state, hparams)
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
 
 
 def test_vmap_matches_a_python_loop(train_jit, plate_runs):

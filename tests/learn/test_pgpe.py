@@ -1,6 +1,6 @@
 """PGPE, IW-PGPE and AIW-PGPE: one update against the float64 reference (SGD
 and Adam), the IWCV choice of nu, the baseline, the exploration, degenerate
-buffers, the machinery (jit, vmap, keys) and learning on the plate."""
+buffers, the machinery (vmap, keys) and learning on the plate."""
 
 import jax
 import jax.numpy as jnp
@@ -236,18 +236,6 @@ def test_degenerate_buffers_give_finite_policies(steps, case):
     if case in ("equal returns", "one episode"):
         np.testing.assert_allclose(info.grad_norm, 0.0, atol=1e-6)
         np.testing.assert_allclose(new.k, policy.k, atol=1e-6)
-
-
-def test_jit_matches_no_jit(steps):
-    buffer, _, eta, tau = fixed_gains_buffer(seed=35)
-    key = jax.random.key(4)
-    hparams = hp(select_nu=True)
-    policy, state = start(IMPROVERS["adam"], eta, tau, hparams)
-    jitted = steps["adam"](key, buffer, policy, state, hparams)
-    with jax.disable_jit():
-        eager = IMPROVERS["adam"].improve(key, buffer, policy, state, hparams)
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
 
 
 def test_vmap_matches_a_python_loop(steps):

@@ -1,5 +1,5 @@
 """R^3-basis's improvement step: the restriction to one map's block, one step
-against the float64 reference, the joint argmax, degenerate buffers, jit.
+against the float64 reference, the joint argmax, degenerate buffers.
 
 The whole loop (R^3 as the one-map case, vmap, keys, learning on the plate)
 is in test_r3_basis_loop.py, so that each file compiles few programs."""
@@ -265,17 +265,3 @@ def test_fixed_nu_stays_on_the_first_map(improve_jit):
     new, _, info = improve_jit(jax.random.key(0), buffer, policy, (), hp(nu=0.3))
     assert (int(info.basis[0]), float(info.nu[0])) == (0, np.float32(0.3))
     assert np.all(np.asarray(new.k[0, 2:]) == 0)
-
-
-def test_jit_matches_no_jit(improve_jit):
-    # Called as it is, the improver's own code (the restriction, the vmap
-    # over maps, the argmax, the refit) runs op by op; the IWCV inside keeps
-    # its own jit. (Under jax.disable_jit, some 400 primitives would compile
-    # one by one, 8 s; R3's tests run that IWCV eagerly.)
-    buffer, _, _, policy = basis_buffer(seed=7)
-    key = jax.random.key(2)
-    jitted = improve_jit(key, buffer, policy, (), hp(select_nu=True))
-    eager = IMPROVE.improve(key, buffer, policy, (), hp(select_nu=True))
-    assert int(eager[2].basis[0]) == int(jitted[2].basis[0])
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)

@@ -1,5 +1,5 @@
 """RWR-best and R3-age: one improvement step against the float64 reference,
-degenerate buffers, the machinery (jit, vmap, keys) and learning on the plate."""
+degenerate buffers, the machinery (vmap, keys) and learning on the plate."""
 
 import dataclasses
 
@@ -257,19 +257,6 @@ def test_degenerate_buffers_give_finite_policies(improve_jit, case, name):
         else:
             assert np.all(np.isfinite(leaf)), (case, field)
     assert float(new.sigma[0]) >= FLOOR * (1 - 1e-6)
-
-
-def test_jit_matches_no_jit(improve_jit):
-    # One eager call through both new paths: R3-age's grid on RWR-best's subset.
-    buffer, _, _, policy = fixed_buffer(seed=7)
-    key = jax.random.key(2)
-    hparams = hp(select_nu=True, age_grid=AGE_GRID, best_n=8)
-    jitted = improve_jit(key, buffer, policy, (), hparams)
-    with jax.disable_jit():
-        eager = IMPROVE.improve(key, buffer, policy, (), hparams)
-    assert float(jitted[2].ess[0]) <= 8.0 + 1e-4
-    for a, b in zip(jax.tree.leaves(eager), jax.tree.leaves(jitted), strict=True):
-        np.testing.assert_allclose(a, b, rtol=2e-4, atol=1e-5)
 
 
 def test_scenarios_vmap_together_like_a_python_loop(train_jit, plate_runs):

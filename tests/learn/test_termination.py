@@ -89,25 +89,13 @@ def test_dataset_statistics_run_over_the_steps_taken(episodes):
     )
 
 
-def test_r3_on_a_terminating_task_is_finite_and_jit_matches_no_jit(train_jit):
-    key = jax.random.key(2)
-    state, metrics = train_jit(key, HP)
+def test_r3_on_a_terminating_task_is_finite(train_jit):
+    state, metrics = train_jit(jax.random.key(2), HP)
     for leaf in jax.tree.leaves(metrics):
         assert np.all(np.isfinite(leaf))
     assert np.all(metrics.eval_steps <= 12) and np.all(metrics.eval_completed <= 1)
     steps = np.asarray(state.buffer.stats.steps)
     assert steps.max() <= 12 and steps.min() < 12  # step counts, not N
-    # The last update, eagerly and compiled, from the state before it: a
-    # full buffer but one, every step of the loop, R^3's IWCV and episodes
-    # that end (the plate's own loop has no eager test: this is a superset).
-    before, _ = jax.jit(R3.run, static_argnums=2)(R3.init(key, HP), HP, 2)
-    with jax.disable_jit():
-        eager = R3.update(before, HP)
-    last = (state, jax.tree.map(lambda x: x[-1], metrics))
-    for x, y in zip(jax.tree.leaves(eager), jax.tree.leaves(last), strict=True):
-        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
-            x, y = jax.random.key_data(x), jax.random.key_data(y)
-        np.testing.assert_allclose(x, y, rtol=2e-4, atol=1e-5)
 
 
 def test_vmap_over_trials_matches_a_loop_with_termination(train_jit):

@@ -349,7 +349,7 @@ def test_reward_is_the_papers(task, params, episodes):
     )
 
 
-def test_step_shapes_no_nan_and_vmap_equals_loop(task, params):
+def test_step_shapes_no_nan_and_independent_rows(task, params):
     keys = jax.random.split(jax.random.key(3), 2)
     actions = jnp.array([[0.2, 0.1], [-10.0, 10.0]])  # the second is clipped
     reset = jax.jit(jax.vmap(task.reset, (0, None)))
@@ -364,13 +364,16 @@ def test_step_shapes_no_nan_and_vmap_equals_loop(task, params):
     for leaf in jax.tree.leaves(states):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert not jnp.isnan(leaf).any()
-    # vmap equals a Python loop over the same starts (un-vmapped step).
-    step_one = jax.jit(task.step)
-    for i in range(2):
-        start = jax.tree.map(lambda x, i=i: x[i], starts)
-        state = step_one(start, actions[i], params)
-        np.testing.assert_allclose(states.obs[i], state.obs, atol=1e-6)
-        np.testing.assert_allclose(states.reward[i], state.reward, atol=1e-6)
+    # The rows are independent: the batch reversed gives its rows reversed,
+    # bit for bit (the same compiled step; a second, un-vmapped compile would
+    # cost 4 s, and test_mjx_matches_native_mujoco holds the batched physics
+    # to native MuJoCo).
+    flip = lambda tree: jax.tree.map(lambda x: x[::-1], tree)  # noqa: E731
+    flipped = step(flip(starts), actions[::-1], params)
+    for a, b in zip(
+        jax.tree.leaves(states), jax.tree.leaves(flip(flipped)), strict=True
+    ):
+        np.testing.assert_array_equal(a, b)
     # Clipping: the second action's targets sit at the ends of the joint ranges.
     ctrl = np.asarray(states.data.ctrl[1])
     model = task.mj_model

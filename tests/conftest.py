@@ -17,26 +17,31 @@ from tests import reference
 r3jax.configure_cpu()
 
 
-#: The slowest test files (CPU seconds on the project's 2-core machine, from
+#: The slowest test files (seconds on the project's 2-core machine, from
 #: ``pytest --durations=0``), slowest first. pytest-xdist hands whole files to
-#: its workers in collection order (``--dist loadfile``), so collecting these
-#: first ends the run with short files on both workers instead of one long
-#: file on one. A file missing here only runs later.
+#: its workers in collection order (``--dist loadfile``, with its reordering
+#: by test count turned off in pyproject.toml), so collecting these first
+#: ends the run with short files on both workers instead of one long file on
+#: one. A file missing here only runs later.
 SLOW_FIRST = (
-    "tests/runner/test_cli.py",
-    "tests/tasks/test_wam.py",
-    "tests/runner/test_parallel.py",
-    "tests/learn/test_termination.py",
-    "tests/learn/test_r3_variants.py",
-    "tests/learn/test_r3.py",
-    "tests/core/test_iwcv.py",
-    "tests/runner/test_sweep_run.py",
-    "tests/learn/test_r3_basis.py",
-    "tests/test_import.py",
-    "tests/runner/test_families_run.py",
-    "tests/learn/test_pgpe.py",
-    "tests/learn/test_r3_wam.py",
-    "tests/learn/test_pg.py",
+    "tests/runner/test_cli.py",  # 41 s
+    "tests/tasks/test_wam.py",  # 31 s
+    "tests/runner/test_parallel.py",  # 31 s
+    "tests/learn/test_r3_wam.py",  # 26 s
+    "tests/runner/test_sweep_run.py",  # 22 s
+    "tests/runner/test_families_run.py",  # 22 s
+    "tests/core/test_iwcv.py",  # 21 s
+    "tests/learn/test_r3_variants.py",  # 21 s
+    "tests/learn/test_r3.py",  # 17 s
+    "tests/test_import.py",  # 16 s
+    "tests/learn/test_pgpe.py",  # 14 s
+    "tests/learn/test_r3_basis_loop.py",  # 13 s
+    "tests/learn/test_r3_basis.py",  # 11 s
+    "tests/learn/test_scenario_loop.py",  # 11 s
+    "tests/learn/test_pg.py",  # 11 s
+    "tests/learn/test_termination.py",  # 8 s
+    "tests/test_numpy_baseline.py",  # 8 s
+    "tests/core/test_aiw.py",  # 8 s
 )
 
 

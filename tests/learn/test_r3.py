@@ -107,11 +107,16 @@ def test_accumulated_return_equals_recorded_return():
     task, params = Plate(), Plate().default_params()
     state = R3_SMALL.init(jax.random.key(0), HP)
     key = jax.random.key(9)
-    recorded = collect(key, task, params, state.policy, SMALL.features, 1, 6)
-    expected = discounted_returns(recorded.rewards, 0.95)[0]
-    accumulated = discounted_return(
-        jax.random.split(key, 1)[0], task, params, state.policy, SMALL.features, 6, 0.95
-    )
+    # Each compiled on its own (op by op, they would compile some 80 ops).
+    recorded = jax.jit(
+        lambda key, policy: collect(key, task, params, policy, SMALL.features, 1, 6)
+    )(key, state.policy)
+    expected = discounted_returns(np.asarray(recorded.rewards), 0.95)[0]
+    accumulated = jax.jit(
+        lambda key, policy: discounted_return(
+            key, task, params, policy, SMALL.features, 6, 0.95
+        )
+    )(jax.random.split(key, 1)[0], state.policy)
     np.testing.assert_allclose(accumulated, expected, rtol=1e-6)
 
 
@@ -121,15 +126,16 @@ def test_rollout_batch_records_the_first_and_summarises_the_rest():
     task, params = Plate(), Plate().default_params()
     policy = R3_SMALL.init(jax.random.key(0), HP).policy
     keys = jax.random.split(jax.random.key(3), 7)
-    starts, noise = jax.vmap(episode_start, (0, None, None, None, None))(
-        keys, task, params, 6, jnp.float32
-    )
+    starts, noise = jax.jit(
+        jax.vmap(lambda key: episode_start(key, task, params, 6, jnp.float32))
+    )(keys)
     recorded, evaluated = jax.jit(
         lambda s, e: rollout_batch(s, e, task, params, policy, SMALL.features, 3, 0.9)
     )(starts, noise)
-    full = jax.vmap(rollout_from, (0, 0, None, None, None, None))(
-        starts, noise, task, params, policy, SMALL.features
-    )
+    full = jax.jit(
+        jax.vmap(lambda s, e: rollout_from(s, e, task, params, policy, SMALL.features))
+    )(starts, noise)
+    full = jax.tree.map(np.asarray, full)
     for got, want in zip(recorded, full, strict=True):
         np.testing.assert_allclose(got, want[:3], rtol=1e-6, atol=1e-7)
     rest = jax.tree.map(lambda x: x[3:], full)

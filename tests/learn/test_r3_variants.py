@@ -88,7 +88,8 @@ def plate_runs():
 def test_best_episodes_keeps_the_largest_and_breaks_ties_to_the_latest():
     em = jnp.array([3.0, 1.0, 3.0, 2.0, 3.0, 9.0])
     use = jnp.array([True, True, True, True, True, False])  # slot 5 is empty
-    chosen = lambda n: np.flatnonzero(best_episodes(em, use, n)).tolist()  # noqa: E731
+    select = jax.jit(best_episodes)
+    chosen = lambda n: np.flatnonzero(select(em, use, n)).tolist()  # noqa: E731
     assert chosen(2) == [2, 4]
     assert chosen(4) == [0, 2, 3, 4]
     assert chosen(0) == chosen(5) == chosen(100) == [0, 1, 2, 3, 4]
@@ -98,17 +99,20 @@ def test_best_episodes_keeps_the_largest_and_breaks_ties_to_the_latest():
 
 
 def test_best_episodes_matches_reference_on_random_ties_zeros_and_inf():
+    # Buffers of 1-29 slots in 29 (one compile): the slots past a buffer's
+    # size are empty, and hold values that would otherwise be chosen.
     rng = np.random.default_rng(0)
     chosen = jax.jit(best_episodes)
     for trial in range(200):
         size = int(rng.integers(1, 30))
         values = (
-            rng.normal(size=size),
-            rng.integers(-2, 3, size=size).astype(float),
-            rng.choice([0.0, -0.0, np.inf, 1.0, -1.0, 1e-30], size=size),
+            rng.normal(size=29),
+            rng.integers(-2, 3, size=29).astype(float),
+            rng.choice([0.0, -0.0, np.inf, 1.0, -1.0, 1e-30], size=29),
         )[trial % 3]
         em = np.asarray(values, np.float32)
-        use = rng.random(size) < 0.7
+        em[size:] = np.inf
+        use = (rng.random(29) < 0.7) & (np.arange(29) < size)
         for n in (-1, 0, 1, int(rng.integers(0, size + 3)), size):
             expected = reference.best_episodes(em, use, n)
             np.testing.assert_array_equal(chosen(em, use, n), expected)

@@ -27,11 +27,17 @@ R3 = make_r3(CONFIG)
 HP = hyperparams(TASK, select_nu=True, init_k_low=-0.4, init_k_high=-0.2)
 
 
+def _collect(key, task, policy, num_episodes, num_steps):
+    """``collect`` compiled (op by op it would compile some 50 ops)."""
+    run = lambda key, params, policy: collect(  # noqa: E731
+        key, task, params, policy, linear_features, num_episodes, num_steps
+    )
+    return jax.jit(run)(key, task.default_params(), policy)
+
+
 @pytest.fixture(scope="module")
 def episodes():
-    return collect(
-        jax.random.key(0), TASK, TASK.default_params(), PUSHING, linear_features, 8, 12
-    )
+    return _collect(jax.random.key(0), TASK, PUSHING, 8, 12)
 
 
 @pytest.fixture(scope="module")
@@ -63,14 +69,14 @@ def test_rollout_masks_the_steps_after_termination(episodes):
 
 def test_a_task_without_done_never_ends():
     plate = Plate()
-    recorded = collect(
-        jax.random.key(1), plate, plate.default_params(), PUSHING, linear_features, 3, 7
-    )
+    recorded = _collect(jax.random.key(1), plate, PUSHING, 3, 7)
     assert np.asarray(recorded.alive).all() and np.asarray(recorded.completed).all()
 
 
 def test_dataset_statistics_run_over_the_steps_taken(episodes):
-    batch = summarise_dataset(episodes, PUSHING, linear_features, 0.95)
+    batch = jax.jit(summarise_dataset, static_argnums=2)(
+        episodes, PUSHING, linear_features, 0.95
+    )
     phi = np.asarray(episodes.obs[:, :, 0], np.float64)  # [M, N, b]
     actions = np.asarray(episodes.actions[:, :, 0], np.float64)
     alive = np.asarray(episodes.alive)

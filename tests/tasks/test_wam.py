@@ -361,14 +361,15 @@ def test_step_shapes_no_nan_and_independent_rows(task, params):
     assert states.on_tray.shape == (2,) and states.on_tray.dtype == jnp.bool_
     # The task protocol's termination flag (r3jax.tasks.base) is off-the-tray.
     np.testing.assert_array_equal(episode_done(states), ~states.on_tray)
+    states = jax.tree.map(np.asarray, states)
     for leaf in jax.tree.leaves(states):
-        if jnp.issubdtype(leaf.dtype, jnp.floating):
-            assert not jnp.isnan(leaf).any()
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert not np.isnan(leaf).any()
     # The rows are independent: the batch reversed gives its rows reversed,
     # bit for bit (the same compiled step; a second, un-vmapped compile would
     # cost 4 s, and test_mjx_matches_native_mujoco holds the batched physics
     # to native MuJoCo).
-    flip = lambda tree: jax.tree.map(lambda x: x[::-1], tree)  # noqa: E731
+    flip = lambda tree: jax.tree.map(lambda x: np.asarray(x)[::-1], tree)  # noqa: E731
     flipped = step(flip(starts), actions[::-1], params)
     for a, b in zip(
         jax.tree.leaves(states), jax.tree.leaves(flip(flipped)), strict=True

@@ -99,8 +99,8 @@ def test_best_episodes_keeps_the_largest_and_breaks_ties_to_the_latest():
 
 
 def test_best_episodes_matches_reference_on_random_ties_zeros_and_inf():
-    # Buffers of 1-29 slots in 29 (one compile): the slots past a buffer's
-    # size are empty, and hold values that would otherwise be chosen.
+    # Buffers of 1 to 29 slots, padded to 29 so that one compile serves all:
+    # the padding is empty slots holding values that would otherwise win.
     rng = np.random.default_rng(0)
     chosen = jax.jit(best_episodes)
     for trial in range(200):
@@ -261,6 +261,14 @@ def test_degenerate_buffers_give_finite_policies(improve_jit, case, name):
         else:
             assert np.all(np.isfinite(leaf)), (case, field)
     assert float(new.sigma[0]) >= FLOOR * (1 - 1e-6)
+
+
+def test_best_n_bounds_the_effective_sample_size(improve_jit):
+    # Both new paths at once: R3-age's grid on RWR-best's subset of 8.
+    buffer, _, _, policy = fixed_buffer(seed=7)
+    hparams = hp(select_nu=True, age_grid=AGE_GRID, best_n=8)
+    info = improve_jit(jax.random.key(2), buffer, policy, (), hparams)[2]
+    assert 1.0 <= float(info.ess[0]) <= 8.0 + 1e-4
 
 
 def test_scenarios_vmap_together_like_a_python_loop(train_jit, plate_runs):

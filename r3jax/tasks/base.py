@@ -27,6 +27,11 @@ and optionally a third:
   return (the task decides what an ended episode pays: the arm charges -1 per
   remaining step, a task that should pay nothing returns zeros).
 
+``obs`` may be a property computed from other fields. For speed, carry each
+state component as its own leaf and build ``obs`` there: the plate's step
+runs twice as fast with ``x`` and ``xdot`` as separate ``[A]`` arrays as with
+one stacked ``[A, 2]`` field (:class:`r3jax.tasks.plate.PlateState`).
+
 ``params`` is a pytree of traced numbers (friction, initial-state ranges, ...),
 so one compiled program serves a sweep over them. Both functions must be
 vmappable over keys, states and actions.

@@ -41,8 +41,25 @@ class PlateParams(NamedTuple):
 
 
 class PlateState(NamedTuple):
-    obs: jax.Array  # [1, 2]: (x, xdot) of the single subsystem
+    """The ball's state, its two components as separate leaves.
+
+    Batched, a stacked ``obs: [B, 1, 2]`` carried through the rollout's
+    ``lax.scan`` made XLA keep it in a transposed layout, copy it at every
+    step and split the step into five kernels; with ``x`` and ``xdot`` as
+    their own ``[B, 1]`` arrays the step is one elementwise kernel, twice as
+    fast, with bitwise the same episodes (benchmarks/README.md,
+    "Measurements behind code choices"). ``obs`` stacks them where the
+    policy's features or a record read it.
+    """
+
+    position: jax.Array  # [1]: x of the single subsystem
+    velocity: jax.Array  # [1]: xdot
     reward: jax.Array  # [1]: reward of the transition into this state
+
+    @property
+    def obs(self) -> jax.Array:
+        """``[1, 2]``: ``(x, xdot)`` of the single subsystem."""
+        return jnp.stack([self.position, self.velocity], axis=-1)
 
 
 class Plate:
@@ -69,17 +86,17 @@ class Plate:
         low = jnp.asarray(params.init_low)
         high = jnp.asarray(params.init_high)
         s = jax.random.uniform(key, (2,), dtype=low.dtype, minval=low, maxval=high)
-        return PlateState(obs=s[None, :], reward=jnp.zeros((1,), s.dtype))
+        return PlateState(s[:1], s[1:], reward=jnp.zeros((1,), s.dtype))
 
     def step(
         self, state: PlateState, action: jax.Array, params: PlateParams
     ) -> PlateState:
-        x, xdot = state.obs[0, 0], state.obs[0, 1]
-        angle = jnp.clip(action[0], -params.action_limit, params.action_limit)
+        x, xdot = state.position, state.velocity  # [1] each
+        angle = jnp.clip(action, -params.action_limit, params.action_limit)
         drag = -(params.friction / params.mass) * xdot
         xdot_next = xdot + params.dt * (drag - params.gravity * jnp.sin(angle))
         x_next = x + xdot_next * params.dt
-        s_next = jnp.stack([x_next, xdot_next])
-        q = jnp.asarray(params.state_cost, s_next.dtype)
-        reward = -jnp.sum(q * s_next**2) - params.action_cost * angle**2
-        return PlateState(obs=s_next[None, :], reward=reward[None])
+        q = jnp.asarray(params.state_cost, x.dtype)
+        state_cost = q[0] * x_next**2 + q[1] * xdot_next**2  # s'^T diag(q) s'
+        reward = -state_cost - params.action_cost * angle**2
+        return PlateState(x_next, xdot_next, reward)

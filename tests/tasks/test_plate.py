@@ -14,7 +14,7 @@ PARAMS = TASK.default_params()
 
 
 def _state(x, xdot):
-    return PlateState(obs=jnp.array([[x, xdot]]), reward=jnp.zeros(1))
+    return PlateState(jnp.array([x]), jnp.array([xdot]), reward=jnp.zeros(1))
 
 
 def test_step_matches_hand_computation():

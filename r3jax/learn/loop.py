@@ -217,7 +217,8 @@ class _Stages(NamedTuple):
     the improver otherwise than collection and evaluation."""
 
     init: Callable[[jax.Array, Any], TrainState]
-    collect: Callable[[TrainState, Any], Collected]
+    evaluation_starts: Callable[[jax.Array, Any], tuple[Any, jax.Array]]
+    collect: Callable[[TrainState, Any, Any], Collected]
     improve: Callable[[Collected, Any], tuple[GaussianPolicy, Any, Any]]
     finish: Callable[[Collected, GaussianPolicy, Any, Any], tuple[TrainState, Metrics]]
 
@@ -246,22 +247,35 @@ def _stages(config, improver: Improver) -> _Stages:
             eval_key=key_eval,
         )
 
-    def collect_stage(state: TrainState, hp) -> Collected:
+    def starts(keys, hp):
+        return jax.vmap(episode_start, (0, None, None, None, None))(
+            keys, task, hp.task_params, n, hp.init_sigma.dtype
+        )
+
+    def evaluation_starts(eval_key: jax.Array, hp) -> tuple[Any, jax.Array]:
+        """The ``E`` evaluation episodes' starts and noise ``[E, N, A]``.
+
+        They come from the run's fixed ``eval_key`` (common random numbers),
+        the same at every iteration, so a run draws them once, before its
+        loop: XLA does not hoist them by itself (they are larger than the
+        key); drawn in the loop, they and their copies for every scenario
+        cost a quarter of a Fig. 6 cell's run at 200 trials
+        (benchmarks/README.md, "Measurements behind code choices").
+        """
+        return starts(jax.random.split(eval_key, config.eval_episodes), hp)
+
+    def collect_stage(state: TrainState, hp, starts_eval=None) -> Collected:
+        """``D^L`` and ``J(theta_L)``; ``starts_eval`` from
+        :func:`evaluation_starts` (``None``: drawn here)."""
         key, key_collect, key_improve = jax.random.split(state.key, 3)
         policy = state.policy
+        if starts_eval is None:
+            starts_eval = evaluation_starts(state.eval_key, hp)
 
         # D^L and the Monte Carlo evaluation of theta_L run as one batch of
         # rollouts, so the compiled program holds one copy of the task's step
-        # (the MJX arm compiles for many seconds per copy). The evaluation
-        # starts use the same keys at every iteration (common random numbers)
-        # and are drawn apart from D^L's, so XLA hoists them out of the loop.
-        def starts(keys):
-            return jax.vmap(episode_start, (0, None, None, None, None))(
-                keys, task, hp.task_params, n, policy.sigma.dtype
-            )
-
-        starts_collect = starts(jax.random.split(key_collect, m))
-        starts_eval = starts(jax.random.split(state.eval_key, config.eval_episodes))
+        # (the MJX arm compiles for many seconds per copy).
+        starts_collect = starts(jax.random.split(key_collect, m), hp)
         first_states, noise = jax.tree.map(
             lambda a, b: jnp.concatenate([a, b]), starts_collect, starts_eval
         )
@@ -326,7 +340,7 @@ def _stages(config, improver: Improver) -> _Stages:
         )
         return next_state, collected.metrics._replace(info=info)
 
-    return _Stages(init, collect_stage, improve_stage, finish)
+    return _Stages(init, evaluation_starts, collect_stage, improve_stage, finish)
 
 
 def make_loop(config, improver: Improver) -> Loop:
@@ -340,14 +354,16 @@ def make_loop(config, improver: Improver) -> Loop:
     """
     stages = _stages(config, improver)
 
-    def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
-        collected = stages.collect(state, hp)
+    def update(state: TrainState, hp, starts_eval=None) -> tuple[TrainState, Metrics]:
+        collected = stages.collect(state, hp, starts_eval)
         return stages.finish(collected, *stages.improve(collected, hp))
 
     def run(state: TrainState, hp, num_iterations: int):
-        """``num_iterations`` updates in one ``lax.scan`` (a chunk of a run)."""
+        """``num_iterations`` updates in one ``lax.scan`` (a chunk of a run);
+        the evaluation's starts are drawn once, before it."""
+        starts_eval = stages.evaluation_starts(state.eval_key, hp)
         return jax.lax.scan(
-            lambda s, _: update(s, hp), state, None, length=num_iterations
+            lambda s, _: update(s, hp, starts_eval), state, None, length=num_iterations
         )
 
     def train(key: jax.Array, hp) -> tuple[TrainState, Metrics]:
@@ -405,21 +421,29 @@ def make_scenario_loop(
             return jax.lax.map(lambda args: per_trial(*args), (collected, hp))
         return jax.vmap(per_trial)(collected, hp)
 
-    def update(state: TrainState, hp) -> tuple[TrainState, Metrics]:
+    def update(state: TrainState, hp, starts_eval) -> tuple[TrainState, Metrics]:
         # Every scenario of a trial holds the trial's keys (init draws them
-        # from its key alone): read once, D^L's noise and the evaluation's
-        # draws are drawn once per trial instead of once per scenario.
+        # from its key alone): read once, D^L's noise is drawn once per trial
+        # instead of once per scenario.
         shared = state._replace(key=state.key[0], eval_key=state.eval_key[0])
         axes = TrainState(
             policy=0, learner=0, buffer=0, iteration=0, key=None, eval_key=None
         )
-        collected = jax.vmap(jax.vmap(stages.collect, (0, None)), (axes, 0))(shared, hp)
+        collect = jax.vmap(jax.vmap(stages.collect, (0, None, 0)), (axes, 0, (0, None)))
+        collected = collect(shared, hp, starts_eval)
         improved = improve(collected, hp)
         return jax.vmap(jax.vmap(stages.finish))(collected, *improved)
 
     def run(state: TrainState, hp, num_iterations: int):
+        # The evaluation's starts, drawn once for the scan: the states [S, T,
+        # E, ...] (P_1 is a hyper-parameter), the noise [T, E, N, A] (it is
+        # not: one copy serves every scenario).
+        per_trial = jax.vmap(stages.evaluation_starts, (0, None))
+        starts_eval = jax.vmap(per_trial, (None, 0), out_axes=(0, None))(
+            state.eval_key[0], hp
+        )
         state, metrics = jax.lax.scan(
-            lambda s, _: update(s, hp), state, None, length=num_iterations
+            lambda s, _: update(s, hp, starts_eval), state, None, length=num_iterations
         )
         # [n, S, T, ...] -> [S, T, n, ...], as vmap over scan stacks them.
         return state, jax.tree.map(lambda x: jnp.moveaxis(x, 0, 2), metrics)

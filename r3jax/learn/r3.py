@@ -402,6 +402,7 @@ def _buffer_folds(
 def subsystem_improver(
     config: R3Config,
     fit_subsystem: Callable[[SubsystemData, Hyperparams], tuple[tuple, Any]],
+    reads_folds: Callable[[Hyperparams], jax.Array] | None = None,
 ) -> Improver:
     """A stateless improver that refits every subsystem on its own.
 
@@ -413,16 +414,37 @@ def subsystem_improver(
     hp) -> ((k [b], sigma []), info)`` under ``jax.vmap`` over subsystems, so
     ``info``'s leaves gain a leading ``[A]``. R^3 (:func:`r3_improver`) and
     R^3-basis (:mod:`r3jax.learn.r3_basis`) are such improvers.
+
+    ``reads_folds(hp)``, a traced bool, says whether ``fit_subsystem`` reads
+    the folds this step (``None``: always). Where it is false the folds are
+    not drawn, and where ``hp.best_n <= 0`` the selection of the best
+    episodes is skipped: both are ``lax.cond`` s, branches wherever ``hp`` is
+    not batched (:func:`r3jax.learn.loop.make_scenario_loop`'s
+    ``improve_in_turn``), so NIW and IW beside R^3 do not pay for them.
     """
+
+    def draw_folds(key, buffer):
+        return _buffer_folds(key, buffer, config)
+
+    def no_folds(key, buffer):
+        # Zeros shaped like draw_folds' output; nothing reads them.
+        shapes = jax.eval_shape(draw_folds, key, buffer)
+        return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
     def improve(key, buffer: Buffer, policy: GaussianPolicy, learner, hp):
         use = jnp.where(hp.reuse, buffer.mask, newest_dataset(buffer))
-        fold_ids, fold_order = (
-            _buffer_folds(key, buffer, config)
-            if config.iwcv
-            else (jnp.zeros(buffer.dataset_id.shape, jnp.int32), None)
-        )
+        if not config.iwcv:
+            fold_ids, fold_order = jnp.zeros(buffer.dataset_id.shape, jnp.int32), None
+        elif reads_folds is None:
+            fold_ids, fold_order = draw_folds(key, buffer)
+        else:
+            fold_ids, fold_order = jax.lax.cond(
+                reads_folds(hp), draw_folds, no_folds, key, buffer
+            )
         ages = dataset_ages(buffer)
+
+        def keep_all(em_weights, use, n):
+            return use  # what best_episodes gives for n <= 0
 
         def one_subsystem(k, sigma, stats, returns, em_weights, log_p_behaviour):
             data = SubsystemData(
@@ -431,7 +453,9 @@ def subsystem_improver(
                 em_weights=em_weights,
                 log_p_behaviour=log_p_behaviour,
                 log_w=trajectory_log_likelihood(stats, k, sigma) - log_p_behaviour,
-                use=best_episodes(em_weights, use, hp.best_n),
+                use=jax.lax.cond(
+                    hp.best_n > 0, best_episodes, keep_all, em_weights, use, hp.best_n
+                ),
                 fold_ids=fold_ids,
                 ages=ages,
                 fold_order=fold_order,
@@ -504,7 +528,7 @@ def r3_improver(config: R3Config) -> Improver:
         info = R3Info(nu0, rho, scores[:, column], scores, ess, em_ess)
         return (k_next, sigma_next), info
 
-    return subsystem_improver(config, choose_and_fit)
+    return subsystem_improver(config, choose_and_fit, lambda hp: hp.select_nu)
 
 
 def make_r3(config: R3Config) -> Loop:

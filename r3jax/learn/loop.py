@@ -275,10 +275,14 @@ def _stages(config, improver: Improver) -> _Stages:
         # D^L and the Monte Carlo evaluation of theta_L run as one batch of
         # rollouts, so the compiled program holds one copy of the task's step
         # (the MJX arm compiles for many seconds per copy).
-        starts_collect = starts(jax.random.split(key_collect, m), hp)
-        first_states, noise = jax.tree.map(
-            lambda a, b: jnp.concatenate([a, b]), starts_collect, starts_eval
+        states_collect, noise_collect = starts(jax.random.split(key_collect, m), hp)
+        states_eval, noise_eval = starts_eval
+        first_states = jax.tree.map(
+            lambda a, b: jnp.concatenate([a, b]), states_collect, states_eval
         )
+        # The noise stays in its two parts: the evaluation's is the same at
+        # every iteration, and rollout_batch reads both step by step.
+        noise = (noise_collect, noise_eval)
         if explore is None:
             exploration, acting, policy_axis = None, policy, None
         else:

@@ -106,7 +106,7 @@ class Evaluated(NamedTuple):
 
 def rollout_batch(
     states: Any,
-    noise: jax.Array,
+    noise: jax.Array | tuple[jax.Array, ...],
     task: Task,
     params: Any,
     policy: GaussianPolicy,
@@ -119,7 +119,11 @@ def rollout_batch(
     recorded and the others summarised on the fly.
 
     ``states``: ``[B, ...]`` starts and ``noise``: ``[B, N, A]``
-    (:func:`episode_start`); ``policy`` one for all (``policy_axis=None``) or
+    (:func:`episode_start`), or a tuple of parts ``[B_i, N, A]`` whose
+    concatenation is the batch's noise: each step reads its slice of every
+    part, so that a part fixed for a whole run (the evaluation's, in the
+    loop) is not concatenated and transposed anew at every iteration;
+    ``policy`` one for all (``policy_axis=None``) or
     one per episode (``policy_axis=0``, leaves ``[B, ...]``). Returns the
     recorded :class:`Episodes` ``[R, N, ...]`` (exactly :func:`rollout_from`'s)
     and, of the other ``B - R`` episodes, only what ``J`` needs
@@ -133,14 +137,18 @@ def rollout_batch(
     (benchmarks/README.md, "Where the run phase goes").
     """
     r = num_recorded
+    parts = noise if isinstance(noise, tuple) else (noise,)
+    batch, _, num_sub = (sum(p.shape[0] for p in parts), *parts[0].shape[1:])
+    dtype = parts[0].dtype
     act = jax.vmap(
         lambda state, eps, policy: _act(task, params, policy, features, state, eps),
         (0, 0, policy_axis),
     )
-    zero = jnp.zeros(noise.shape[:1], bool)[r:]
+    zero = jnp.zeros((batch - r,), bool)
 
-    def step(carry, eps):
+    def step(carry, eps_parts):
         state, total, discount, ended, steps = carry
+        eps = jnp.concatenate(eps_parts) if len(eps_parts) > 1 else eps_parts[0]
         action, next_state = act(state, eps, policy)
         done = episode_done(next_state)
         record = jax.tree.map(
@@ -151,15 +159,15 @@ def rollout_batch(
         carry = (next_state, total, discount * gamma, ended | done[r:], steps)
         return carry, record
 
-    dtype = noise.dtype
     init = (
         states,
-        jnp.zeros((noise.shape[0] - r, noise.shape[2]), dtype),
+        jnp.zeros((batch - r, num_sub), dtype),
         jnp.ones((), dtype),
         zero,
         jnp.zeros(zero.shape, dtype),
     )
-    carry, records = jax.lax.scan(step, init, jnp.swapaxes(noise, 0, 1))
+    time_major = tuple(jnp.swapaxes(part, 0, 1) for part in parts)  # [N, B_i, A]
+    carry, records = jax.lax.scan(step, init, time_major)
     _, total, _, ended, steps = carry
     obs, actions, rewards, done_after = jax.tree.map(
         lambda x: jnp.swapaxes(x, 0, 1), records

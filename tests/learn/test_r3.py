@@ -144,6 +144,17 @@ def test_rollout_batch_records_the_first_and_summarises_the_rest():
     )
     np.testing.assert_array_equal(evaluated.steps, np.sum(rest.alive, axis=1))
     np.testing.assert_array_equal(evaluated.completed, rest.completed)
+    # The noise in parts (as the loop passes it, the evaluation's apart) is
+    # the concatenated noise, step by step: the same episodes, bit for bit.
+    in_parts = jax.jit(
+        lambda s, e: rollout_batch(
+            s, (e[:2], e[2:5], e[5:]), task, params, policy, SMALL.features, 3, 0.9
+        )
+    )(starts, noise)
+    for got, want in zip(
+        jax.tree.leaves(in_parts), jax.tree.leaves((recorded, evaluated))
+    ):
+        np.testing.assert_array_equal(got, want)
 
 
 def test_config_rejects_bad_layouts():

@@ -57,17 +57,14 @@ def op_counts(
     eval_episodes: int,
     b: int = 2,
     lean: bool = False,
-    eval_draws_hoisted: bool = False,
 ) -> dict[str, dict[str, float]]:
     """Work of one run (one trial, one scenario), by component, from the shapes.
 
     ``lean=False`` follows r3jax's compiled program: one subsystem, every
     buffer operation over the fixed capacity ``C = L_max M`` (masked slots
     included). The evaluation draws (fixed key: the same numbers at every
-    iteration) count once per iteration, or once per run when XLA hoisted
-    them out of the iteration loop (``eval_draws_hoisted``, read from the
-    optimised HLO by :func:`detect_hoisted_eval_draws`). ``lean=True`` counts only
-    the ``L M`` episodes collected so far, and the evaluation draws once.
+    iteration) count once per run, as the loop draws them before its scan.
+    ``lean=True`` counts only the ``L M`` episodes collected so far.
     :func:`xla_cost_check` compares the IWCV part with XLA's cost analysis.
 
     An elementwise select, compare, add or multiply counts as one flop, a
@@ -98,7 +95,7 @@ def op_counts(
             out[component][kind] += value
 
     for it in range(iterations):
-        if it == 0 or not (lean or eval_draws_hoisted):
+        if it == 0:
             add("eval_draws", normal=eval_episodes * n, uniform=2 * eval_episodes)
         c = (it + 1) * m if lean else iterations * m
         # D^L: M recorded episodes, statistics, returns, Eq. (9), log P.
@@ -136,15 +133,15 @@ def op_counts(
     return out
 
 
-def cell_counts(
-    config, m: int, lean: bool, eval_draws_hoisted: bool = False
-) -> dict[str, dict[str, float]]:
+def cell_counts(config, m: int, lean: bool) -> dict[str, dict[str, float]]:
     """Work of one cell (every trial and scenario), by component and kind.
 
-    As computed (``lean=False``): every scenario runs every component except
-    the random draws, which depend on the trial key only (``vmap`` leaves
-    them unbatched over scenarios). Lean: besides, only the scenarios that
-    choose ``nu`` need IWCV.
+    Every scenario runs every component except the random draws, which
+    depend on the trial key only (``vmap`` leaves them unbatched over
+    scenarios), and the folds, which only the scenarios that choose ``nu``
+    draw. Lean: besides, only those scenarios need IWCV (as computed, the
+    improver's ``lax.map`` over scenarios skips it for the others too, but
+    a ``vmap`` over them would not).
     """
     parts = op_counts(
         m,
@@ -154,13 +151,13 @@ def cell_counts(
         config.folds,
         config.eval_episodes,
         lean=lean,
-        eval_draws_hoisted=eval_draws_hoisted,
     )
     scenarios = len(config.scenarios)
     choosing = sum(name == "R3" for name in config.scenarios)
     weight = {c: 1 if c in PER_TRIAL else scenarios for c in parts}
+    weight.update(folds=min(choosing, 1))
     if lean:
-        weight.update(iwcv=choosing, folds=min(choosing, 1))
+        weight.update(iwcv=choosing)
     return {
         c: {kind: config.trials * weight[c] * v for kind, v in work.items()}
         for c, work in parts.items()
@@ -169,19 +166,6 @@ def cell_counts(
 
 def total_counts(components: dict[str, dict[str, float]]) -> dict[str, float]:
     return {kind: sum(work[kind] for work in components.values()) for kind in KINDS}
-
-
-def detect_hoisted_eval_draws(compiled, config) -> bool:
-    """Whether XLA moved the evaluation noise out of the iteration loop.
-
-    Looks for the noise array ``[T, E, N, A]`` among the values a ``while``
-    loop of the optimised HLO carries (a loop-invariant operand).
-    """
-    shape = f"[{config.trials},{config.eval_episodes},{config.steps},1]"
-    return any(
-        " while(" in line and (f"f32{shape}" in line or f"f64{shape}" in line)
-        for line in compiled.as_text().splitlines()
-    )
 
 
 def xla_cost_check(config, m: int) -> dict[str, float]:
@@ -286,14 +270,10 @@ def floor_seconds(counts: dict[str, float], peaks: dict[str, float]) -> dict:
 
 
 def sweep_floor(config, peaks: dict[str, float], lean: bool) -> dict:
-    """Floor seconds of every cell of ``config``, by cell and in all.
-
-    ``lean=False`` assumes XLA hoists the evaluation draws out of the
-    iteration loop (``profile_cells.py`` reads it from the optimised HLO).
-    """
+    """Floor seconds of every cell of ``config``, by cell and in all."""
     cells = {}
     for m in config.episodes:
-        counts = total_counts(cell_counts(config, m, lean, eval_draws_hoisted=True))
+        counts = total_counts(cell_counts(config, m, lean))
         cells[f"M{m}"] = floor_seconds(counts, peaks)["total"]
     return {"cells": cells, "total": sum(cells.values())}
 

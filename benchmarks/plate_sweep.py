@@ -23,9 +23,13 @@ warm run's ``summary.json``, and the wall time during which any cell ran, from
 the run's timeline (``summary.json["timing"]["timeline"]``, :func:`run_phase`;
 cells compile side by side on a CPU). That wall time,
 over the arithmetic floor of the work R^3 needs (``floor.py``, lean: priced
-at this machine's peaks on one JAX device), is ``run_over_floor_T``.
+at this machine's peaks on one JAX device), is ``run_over_floor_T``. The
+peaks are measured in a process of their own in every round, alternated
+with the commands, and the floor takes each peak's best over all rounds and
+trial counts: on a shared machine the peaks vary by a third from one
+measurement to the next, and the best is the floor that is hardest to meet.
 
-With ``--rounds R`` the three commands run ``R`` times, alternated
+With ``--rounds R`` the three commands and the peaks run ``R`` times, alternated
 (``timing.alternate``), and every figure is the median. Prints a table and,
 as the last line, one JSON object: per ``T`` the seconds and ratios, and
 ``numpy_over_r3jax_{cold,warm}_T`` and ``run_over_floor_T`` at the top.
@@ -122,8 +126,25 @@ class Sweep:
         return {"seconds": reported["numpy_seconds"], "process_seconds": done.seconds}
 
 
-def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
-    sets = (*QUICK, f"trials={trials}") if quick else (f"trials={trials}",)
+def measure_peaks() -> dict:
+    """The machine's peaks (``floor.py --peaks-only``), in a process of its
+    own, so that this one never starts JAX's backend beside the others."""
+    done = run_process(python("benchmarks/floor.py", "--peaks-only"))
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def best_peaks(samples: list[dict]) -> dict:
+    return {name: max(sample[name] for sample in samples) for name in samples[0]}
+
+
+def sets_for(trials: int, quick: bool) -> tuple[str, ...]:
+    return (*QUICK, f"trials={trials}") if quick else (f"trials={trials}",)
+
+
+def measure(trials: int, rounds: int, quick: bool, peak_samples: list) -> dict:
+    """Every figure at ``trials`` but the floor (:func:`with_floor`); each
+    round also adds a sample of the peaks to ``peak_samples``."""
+    sets = sets_for(trials, quick)
     records = {"cold": [], "warm": [], "numpy": [], "numpy_score_fixed": []}
     with tempfile.TemporaryDirectory(prefix="r3jax-plate-sweep-") as tmp:
         sweep = Sweep(Path(tmp), sets)
@@ -139,11 +160,16 @@ def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
             records[name].append(sweep.numpy(score_fixed))
             return records[name][-1]["seconds"]
 
+        def peaks() -> float:
+            peak_samples.append(measure_peaks())
+            return 0.0
+
         alternate(
             {
                 "r3jax": r3jax_pair,
                 "numpy": numpy,
                 "numpy_score_fixed": lambda: numpy(score_fixed=True),
+                "peaks": peaks,
             },
             rounds,
         )
@@ -156,7 +182,6 @@ def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
             values.append(record)
         return median(values)
 
-    lean = floor.sweep_floor(load(CONFIG, sets), peaks, lean=True)
     result = {
         "r3jax_cold_s": mid("cold", "seconds"),
         "r3jax_warm_s": mid("warm", "seconds"),
@@ -165,12 +190,10 @@ def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
         "numpy_score_fixed_s": mid("numpy_score_fixed", "seconds"),
         "run_phase_warm_s": mid("warm", "run_phase", "seconds"),
         "run_phase_cold_s": mid("cold", "run_phase", "seconds"),
-        "floor_lean_s": lean["total"],
-        "floor_lean_cells_s": lean["cells"],
         "devices": records["warm"][-1]["devices"],
         "rounds": records,
     }
-    for cell in lean["cells"]:
+    for cell in records["warm"][-1]["cells"]:
         for side in ("cold", "warm"):
             for phase in ("compile", "run"):
                 result[f"{side}_{cell}_{phase}_s"] = mid(
@@ -182,6 +205,14 @@ def measure(trials: int, rounds: int, quick: bool, peaks: dict) -> dict:
         result[f"numpy_score_fixed_over_r3jax_{side}"] = (
             result["numpy_score_fixed_s"] / result[f"r3jax_{side}_s"]
         )
+    return result
+
+
+def with_floor(result: dict, trials: int, quick: bool, peaks: dict) -> dict:
+    """``result`` with the floor of its sweep at ``peaks`` and the ratio to it."""
+    lean = floor.sweep_floor(load(CONFIG, sets_for(trials, quick)), peaks, lean=True)
+    result["floor_lean_s"] = lean["total"]
+    result["floor_lean_cells_s"] = lean["cells"]
     result["run_over_floor"] = result["run_phase_warm_s"] / lean["total"]
     return result
 
@@ -215,13 +246,20 @@ def main() -> None:
         "--quick", action="store_true", help=f"smoke version: {' '.join(QUICK)}"
     )
     args = parser.parse_args()
-    # The peaks come from a process of their own, so that this one never
-    # starts JAX's backend while the measured processes run.
-    done = run_process(python("benchmarks/floor.py", "--peaks-only"))
-    peaks = json.loads(done.stdout.strip().splitlines()[-1])
-    results = {t: measure(t, args.rounds, args.quick, peaks) for t in args.trials}
+    peak_samples: list[dict] = []
+    results = {
+        t: measure(t, args.rounds, args.quick, peak_samples) for t in args.trials
+    }
+    peaks = best_peaks(peak_samples)
+    for t, result in results.items():
+        with_floor(result, t, args.quick, peaks)
     print_table(results)
-    line = {"machine": {"cpus": os.cpu_count()}, "peaks": peaks, "trials": {}}
+    line = {
+        "machine": {"cpus": os.cpu_count()},
+        "peaks": peaks,
+        "peak_samples": peak_samples,
+        "trials": {},
+    }
     for t, result in results.items():
         for key in (
             "numpy_over_r3jax_cold",

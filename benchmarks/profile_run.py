@@ -10,7 +10,7 @@ trial key alone, e.g. the episodes' starts and the fold draw, is computed
 once per trial, the rest once per scenario and trial):
 
 * ``starts``: the ``M`` collected episodes' initial states and noise (the
-  evaluation's are fixed keys, drawn once per run: XLA hoists them);
+  evaluation's come from fixed keys: the loop draws them once per run);
 * ``rollout_collect``, ``rollout_eval``, ``rollout_all``: ``rollout_batch``
   over the ``M`` recorded episodes, the ``E`` evaluation episodes (their
   returns accumulated on the fly), and both as the one batch ``update`` runs;
@@ -292,8 +292,8 @@ def profile_cell(config, task, m: int, mesh, rounds: int, peaks: dict) -> dict:
         for name in order if round_ % 2 == 0 else order[::-1]:
             times[name].append(call(name))
     iterations = config.iterations
-    floors_lean = floor.cell_counts(config, m, lean=True, eval_draws_hoisted=True)
-    floors_full = floor.cell_counts(config, m, lean=False, eval_draws_hoisted=True)
+    floors_lean = floor.cell_counts(config, m, lean=True)
+    floors_full = floor.cell_counts(config, m, lean=False)
     out = {}
     dispatch = median(times["dispatch"])
     for name in programs:

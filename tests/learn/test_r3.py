@@ -152,7 +152,9 @@ def test_rollout_batch_records_the_first_and_summarises_the_rest():
         )
     )(starts, noise)
     for got, want in zip(
-        jax.tree.leaves(in_parts), jax.tree.leaves((recorded, evaluated))
+        jax.tree.leaves(in_parts),
+        jax.tree.leaves((recorded, evaluated)),
+        strict=True,
     ):
         np.testing.assert_array_equal(got, want)
 

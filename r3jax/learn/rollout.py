@@ -138,8 +138,8 @@ def rollout_batch(
     """
     r = num_recorded
     parts = noise if isinstance(noise, tuple) else (noise,)
-    batch, _, num_sub = (sum(p.shape[0] for p in parts), *parts[0].shape[1:])
-    dtype = parts[0].dtype
+    batch = sum(part.shape[0] for part in parts)
+    num_sub, dtype = parts[0].shape[2], parts[0].dtype
     act = jax.vmap(
         lambda state, eps, policy: _act(task, params, policy, features, state, eps),
         (0, 0, policy_axis),

@@ -1,16 +1,18 @@
 """One Fig. 6 cell's program from two source trees, alternated: compile and run.
 
-``python benchmarks/ab_cells.py A_ROOT B_ROOT [--set KEY=VALUE ...] [--cells 5
-20] [--rounds R] [--calls C]`` runs, ``R`` rounds (default 3), each tree's
-copy of r3jax in a subprocess of its own (``PYTHONPATH=ROOT``; A then B, B
-then A in the next round), and in each subprocess takes every cell's program
-from the runner (``profile_cells.runner_program``: the function and
-arguments ``r3jax run`` compiles), compiles it (XLA's compile alone, timed)
-and calls it ``C`` times (default 3, the best counts). A tree is a checkout,
-e.g. ``git archive main | tar -x -C /tmp/main``. The figures are medians over
-the rounds, and the B/A ratio of each round's figures, medianed: the
-machine's load changes between rounds, and a ratio of neighbours shares it.
-Besides: the optimised HLO's fusions, ``while`` loops and sorts.
+``python benchmarks/ab_cells.py A_ROOT B_ROOT [--config PATH] [--set KEY=VALUE
+...] [--cells 5 20] [--rounds R] [--calls C]`` (the config
+``configs/fig6.yaml`` unless ``--config`` names another, e.g. Fig. 9's) runs,
+``R`` rounds (default 3), each tree's copy of r3jax in a subprocess of its own
+(``PYTHONPATH=ROOT``; A then B, B then A in the next round), and in each
+subprocess takes every cell's program from the runner
+(``profile_cells.runner_program``: the function and arguments ``r3jax run``
+compiles), compiles it (XLA's compile alone, timed) and calls it ``C`` times
+(default 3, the best counts). A tree is a checkout, e.g. ``git archive main |
+tar -x -C /tmp/main``. The figures are medians over the rounds, and the B/A
+ratio of each round's figures, medianed: the machine's load changes between
+rounds, and a ratio of neighbours shares it. Besides: the optimised HLO's
+fusions, ``while`` loops and sorts.
 
 Prints a table and, as its last line, one JSON object.
 """
@@ -26,7 +28,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve()
 
 
-def child(sets: list[str], cells: list[int], calls: int) -> dict:
+def child(config_path: str, sets: list[str], cells: list[int], calls: int) -> dict:
     """In the subprocess: compile and time each cell of this tree's runner."""
     sys.path.insert(0, str(Path(os.environ["PYTHONPATH"].split(":")[0])))
     sys.path.insert(1, str(HERE.parents[1]))
@@ -41,7 +43,7 @@ def child(sets: list[str], cells: list[int], calls: int) -> dict:
     from r3jax.runner import experiments, parallel
     from r3jax.runner.config import load
 
-    config = load(HERE.parents[1] / "configs" / "fig6.yaml", tuple(sets))
+    config = load(HERE.parents[1] / config_path, tuple(sets))
     parallel.request_devices(config.devices, 1, config.trials)
     task, _ = experiments.make_task(config)
     points = experiments.make_points(config, task)
@@ -73,6 +75,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("a")
     parser.add_argument("b")
+    parser.add_argument("--config", default="configs/fig6.yaml")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--cells", type=int, nargs="+", default=[5, 20])
     parser.add_argument("--rounds", type=int, default=3)
@@ -80,13 +83,14 @@ def main() -> None:
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
-        print(json.dumps(child(args.set, args.cells, args.calls)))
+        print(json.dumps(child(args.config, args.set, args.cells, args.calls)))
         return
     trees = {"A": args.a, "B": args.b}
     rounds = {"A": [], "B": []}
     for round_ in range(args.rounds):
         for name in "AB" if round_ % 2 == 0 else "BA":
             command = [sys.executable, str(HERE), trees[name], trees[name], "--child"]
+            command += ["--config", args.config]
             command += [f"--set={item}" for item in args.set]
             command += ["--cells", *map(str, args.cells), "--calls", str(args.calls)]
             env = {**os.environ, "PYTHONPATH": str(Path(trees[name]).resolve())}
@@ -94,7 +98,13 @@ def main() -> None:
                 command, capture_output=True, text=True, env=env, check=True
             )
             rounds[name].append(json.loads(done.stdout.strip().splitlines()[-1]))
-    result = {"trees": trees, "sets": args.set, "rounds": rounds, "cells": {}}
+    result = {
+        "trees": trees,
+        "config": args.config,
+        "sets": args.set,
+        "rounds": rounds,
+        "cells": {},
+    }
     for m in args.cells:
         cell = f"M{m}"
         row = {}

@@ -44,10 +44,10 @@ class PlateState(NamedTuple):
     """The ball's state, its two components as separate leaves.
 
     Batched, a stacked ``obs: [B, 1, 2]`` carried through the rollout's
-    ``lax.scan`` made XLA keep it in a transposed layout, copy it at every
-    step and split the step into five kernels; with ``x`` and ``xdot`` as
-    their own ``[B, 1]`` arrays the step is one elementwise kernel, twice as
-    fast, with bitwise the same episodes (benchmarks/README.md,
+    ``lax.scan`` made XLA keep it in a transposed layout and transpose it
+    back at every step; with ``x`` and ``xdot`` as their own ``[B, 1]``
+    arrays that copy is gone and the step runs twice as fast, with bitwise
+    the same episodes (benchmarks/README.md,
     "Measurements behind code choices"). ``obs`` stacks them where the
     policy's features or a record read it.
     """

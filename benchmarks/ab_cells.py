@@ -39,15 +39,11 @@ def child(config_path: str, sets: list[str], cells: list[int], calls: int) -> di
     r3jax.configure_cpu()
     import jax
 
-    from benchmarks.profile_cells import runner_program
-    from r3jax.runner import experiments, parallel
+    from benchmarks.profile_cells import runner_program, runner_setup
     from r3jax.runner.config import load
 
     config = load(HERE.parents[1] / config_path, tuple(sets))
-    parallel.request_devices(config.devices, 1, config.trials)
-    task, _ = experiments.make_task(config)
-    points = experiments.make_points(config, task)
-    mesh = parallel.trial_mesh(config.devices)
+    task, points, mesh = runner_setup(config)
     out = {"r3jax": str(Path(r3jax.__file__).parent)}
     for m in cells:
         function, args, shardings = runner_program(config, task, points, m, mesh)

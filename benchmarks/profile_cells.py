@@ -162,21 +162,38 @@ def fresh(traced) -> jax.stages.Lowered:
     return traced.lower()
 
 
-def xla_passes(traced) -> tuple[float, dict]:
-    """Compile ``traced`` under the profiler: wall seconds and ms by event."""
-    lowered = fresh(traced)
+def runner_setup(config) -> tuple:
+    """``(task, points, mesh)`` of ``config``, on the devices ``r3jax run``
+    would use (in one process), for :func:`runner_program`."""
+    parallel.request_devices(config.devices, 1, config.trials)
+    task, _ = experiments.make_task(config)
+    points = experiments.make_points(config, task)
+    return task, points, parallel.trial_mesh(config.devices)
+
+
+def profiled(call, skip: tuple[str, ...] = ("$",)) -> tuple[float, collections.Counter]:
+    """``call()`` under ``jax.profiler.trace``: the wall seconds of the traced
+    block, and the milliseconds of the perfetto trace's events summed by name
+    (events whose name starts with one of ``skip`` left out; ``$...`` are
+    Python frames)."""
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         with jax.profiler.trace(tmp, create_perfetto_trace=True):
-            lowered.compile()
+            call()
         seconds = time.perf_counter() - start
         (path,) = glob.glob(f"{tmp}/**/perfetto_trace.json.gz", recursive=True)
         events = json.load(gzip.open(path))["traceEvents"]
     totals = collections.Counter()
     for event in events:
         name = event.get("name", "")
-        if "dur" in event and not name.startswith("$"):
+        if "dur" in event and not name.startswith(skip):
             totals[name] += event["dur"] / 1e3
+    return seconds, totals
+
+
+def xla_passes(traced) -> tuple[float, dict]:
+    """Compile ``traced`` under the profiler: wall seconds and ms by event."""
+    seconds, totals = profiled(fresh(traced).compile)
     return seconds, {name: round(ms, 1) for name, ms in totals.most_common(30)}
 
 
@@ -252,10 +269,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args()
     config = load(CONFIG, tuple(args.set))
-    parallel.request_devices(config.devices, 1, config.trials)
-    task, _ = experiments.make_task(config)
-    points = experiments.make_points(config, task)
-    mesh = parallel.trial_mesh(config.devices)
+    task, points, mesh = runner_setup(config)
     result = {"devices": int(mesh.devices.size), "cells": {}}
     traced = {}
     for m in config.episodes:

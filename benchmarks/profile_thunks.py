@@ -3,10 +3,11 @@
 ``python benchmarks/profile_thunks.py [--set KEY=VALUE ...] [--cells 5 20]
 [--top N]`` (default ``--set trials=200``) compiles each cell's program as
 the runner builds it (``profile_cells.runner_program``), calls it once to warm
-up and once under ``jax.profiler.trace``, and sums the trace's events by name:
+up, once timed and once under ``jax.profiler.trace``, and sums the trace's
+events by name (``profile_cells.profiled``):
 XLA's CPU runtime records every thunk it executes (a fusion, a ``while``
 loop, a copy, a ``dot``), so each row is one kernel of the optimised program,
-its milliseconds summed over the calls and over both devices' threads, with
+its milliseconds summed over its executions and both devices' threads, with
 the source operation XLA's metadata names for it. A ``while`` row includes the
 kernels inside it. :mod:`profile_run` times whole components as programs of
 their own; this shows what inside the one program costs, e.g. a draw that
@@ -17,13 +18,8 @@ Prints, per cell, the wall time of an untraced call and the ``N`` (default
 """
 
 import argparse
-import collections
-import glob
-import gzip
-import json
 import re
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -35,11 +31,14 @@ r3jax.configure_cpu()
 
 import jax  # noqa: E402
 
-from benchmarks.profile_cells import runner_program  # noqa: E402
-from r3jax.runner import experiments, parallel  # noqa: E402
+from benchmarks.profile_cells import (  # noqa: E402
+    CONFIG,
+    profiled,
+    runner_program,
+    runner_setup,
+)
 from r3jax.runner.config import load  # noqa: E402
 
-CONFIG = "configs/fig6.yaml"
 # An instruction of the optimised HLO and the op_name of its metadata.
 INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%([\w.\-]+) = .*?op_name=\"([^\"]+)\"")
 
@@ -53,24 +52,19 @@ def source_ops(hlo_text: str) -> dict[str, str]:
     )
 
 
-def thunk_milliseconds(compiled, args) -> tuple[float, collections.Counter]:
+def thunk_milliseconds(compiled, args):
     """The seconds of an untraced call, and a traced call's milliseconds by
-    event name."""
-    jax.block_until_ready(compiled(*args))  # warm: first-touch, thread pools
+    event name (``Counter``)."""
+
+    def call():
+        jax.block_until_ready(compiled(*args))
+
+    call()  # warm: first-touch, thread pools
     start = time.perf_counter()
-    jax.block_until_ready(compiled(*args))
+    call()
     seconds = time.perf_counter() - start
-    with tempfile.TemporaryDirectory() as tmp:
-        with jax.profiler.trace(tmp, create_perfetto_trace=True):
-            jax.block_until_ready(compiled(*args))
-        (path,) = glob.glob(f"{tmp}/**/perfetto_trace.json.gz", recursive=True)
-        events = json.load(gzip.open(path))["traceEvents"]
-    totals = collections.Counter()
-    for event in events:
-        name = event.get("name", "")
-        # "$..." events are Python frames; ThunkExecutor the executor itself.
-        if "dur" in event and not name.startswith(("$", "ThunkExecutor")):
-            totals[name] += event["dur"] / 1e3
+    # "ThunkExecutor..." events are the executor itself, around the thunks.
+    _, totals = profiled(call, skip=("$", "ThunkExecutor"))
     return seconds, totals
 
 
@@ -81,10 +75,7 @@ def main() -> None:
     parser.add_argument("--top", type=int, default=30)
     args = parser.parse_args()
     config = load(CONFIG, ("trials=200", *args.set))
-    parallel.request_devices(config.devices, 1, config.trials)
-    task, _ = experiments.make_task(config, CONFIG)
-    points = experiments.make_points(config, task, CONFIG)
-    mesh = parallel.trial_mesh(config.devices)
+    task, points, mesh = runner_setup(config)
     for m in args.cells or config.episodes:
         function, fargs, out_shardings = runner_program(config, task, points, m, mesh)
         compiled = jax.jit(function, out_shardings=out_shardings).lower(*fargs)

@@ -78,6 +78,8 @@ def main() -> None:
     parser.add_argument("--calls", type=int, default=3)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if not (HERE.parents[1] / args.config).is_file():
+        parser.error(f"--config {args.config}: no such file in {HERE.parents[1]}")
     if args.child:
         print(json.dumps(child(args.config, args.set, args.cells, args.calls)))
         return

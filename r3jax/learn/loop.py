@@ -253,16 +253,19 @@ def _stages(config, improver: Improver) -> _Stages:
         )
 
     def evaluation_starts(eval_key: jax.Array, hp) -> tuple[Any, jax.Array]:
-        """The ``E`` evaluation episodes' starts and noise ``[E, N, A]``.
+        """The ``E`` evaluation episodes' starts and noise, time-major ``[N, E,
+        A]`` as the step loop reads it.
 
         They come from the run's fixed ``eval_key`` (common random numbers),
         the same at every iteration, so a run draws them once, before its
         loop: XLA does not hoist them by itself (they are larger than the
         key); drawn in the loop, they and their copies for every scenario
-        cost a quarter of a Fig. 6 cell's run at 200 trials
+        cost a quarter of a Fig. 6 cell's run at 200 trials. Laid out
+        ``[E, N, A]``, the noise was transposed at every iteration
         (benchmarks/README.md, "Measurements behind code choices").
         """
-        return starts(jax.random.split(eval_key, config.eval_episodes), hp)
+        states, noise = starts(jax.random.split(eval_key, config.eval_episodes), hp)
+        return states, jnp.swapaxes(noise, 0, 1)
 
     def collect_stage(state: TrainState, hp, starts_eval=None) -> Collected:
         """``D^L`` and ``J(theta_L)``; ``starts_eval`` from
@@ -280,9 +283,10 @@ def _stages(config, improver: Improver) -> _Stages:
         first_states = jax.tree.map(
             lambda a, b: jnp.concatenate([a, b]), states_collect, states_eval
         )
-        # The noise stays in its two parts: the evaluation's is the same at
-        # every iteration, and rollout_batch reads both step by step.
-        noise = (noise_collect, noise_eval)
+        # The noise stays in its two parts, time-major: the evaluation's is
+        # the same at every iteration, and rollout_batch reads both step by
+        # step.
+        noise = (jnp.swapaxes(noise_collect, 0, 1), noise_eval)
         if explore is None:
             exploration, acting, policy_axis = None, policy, None
         else:
@@ -311,6 +315,7 @@ def _stages(config, improver: Improver) -> _Stages:
             m,
             hp.gamma,
             policy_axis,
+            time_major=True,
         )
         batch = summarise_dataset(collected, policy, features, hp.gamma, exploration)
         batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))
@@ -433,16 +438,19 @@ def make_scenario_loop(
         axes = TrainState(
             policy=0, learner=0, buffer=0, iteration=0, key=None, eval_key=None
         )
-        collect = jax.vmap(jax.vmap(stages.collect, (0, None, 0)), (axes, 0, (0, None)))
+        collect = jax.vmap(
+            jax.vmap(stages.collect, (0, None, (0, 1))), (axes, 0, (0, None))
+        )
         collected = collect(shared, hp, starts_eval)
         improved = improve(collected, hp)
         return jax.vmap(jax.vmap(stages.finish))(collected, *improved)
 
     def run(state: TrainState, hp, num_iterations: int):
         # The evaluation's starts, drawn once for the scan: the states [S, T,
-        # E, ...] (P_1 is a hyper-parameter), the noise [T, E, N, A] (it is
-        # not: one copy serves every scenario).
-        per_trial = jax.vmap(stages.evaluation_starts, (0, None))
+        # E, ...] (P_1 is a hyper-parameter), the noise [N, T, E, A] (it is
+        # not: one copy serves every scenario; time-major, as the step loop
+        # reads it).
+        per_trial = jax.vmap(stages.evaluation_starts, (0, None), out_axes=(0, 1))
         starts_eval = jax.vmap(per_trial, (None, 0), out_axes=(0, None))(
             state.eval_key[0], hp
         )

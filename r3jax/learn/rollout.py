@@ -114,6 +114,7 @@ def rollout_batch(
     num_recorded: int,
     gamma: float | jax.Array,
     policy_axis: int | None = None,
+    time_major: bool = False,
 ) -> tuple[Episodes, Evaluated]:
     """A batch of ``B`` episodes from drawn starts, the first ``num_recorded``
     recorded and the others summarised on the fly.
@@ -122,7 +123,10 @@ def rollout_batch(
     (:func:`episode_start`), or a tuple of parts ``[B_i, N, A]`` whose
     concatenation is the batch's noise: each step reads its slice of every
     part, so that a part fixed for a whole run (the evaluation's, in the
-    loop) is not concatenated and transposed anew at every iteration;
+    loop) is not concatenated anew at every iteration. With ``time_major``
+    every part is laid out ``[N, B_i, A]`` instead, as the step loop reads
+    it: the loop draws the evaluation's noise so once per run, where a
+    ``[B_i, N, A]`` part was transposed at every iteration;
     ``policy`` one for all (``policy_axis=None``) or
     one per episode (``policy_axis=0``, leaves ``[B, ...]``). Returns the
     recorded :class:`Episodes` ``[R, N, ...]`` (exactly :func:`rollout_from`'s)
@@ -138,7 +142,9 @@ def rollout_batch(
     """
     r = num_recorded
     parts = noise if isinstance(noise, tuple) else (noise,)
-    batch = sum(part.shape[0] for part in parts)
+    if not time_major:
+        parts = tuple(jnp.swapaxes(part, 0, 1) for part in parts)  # [N, B_i, A]
+    batch = sum(part.shape[1] for part in parts)
     num_sub, dtype = parts[0].shape[2], parts[0].dtype
     act = jax.vmap(
         lambda state, eps, policy: _act(task, params, policy, features, state, eps),
@@ -166,8 +172,7 @@ def rollout_batch(
         zero,
         jnp.zeros(zero.shape, dtype),
     )
-    time_major = tuple(jnp.swapaxes(part, 0, 1) for part in parts)  # [N, B_i, A]
-    carry, records = jax.lax.scan(step, init, time_major)
+    carry, records = jax.lax.scan(step, init, parts)
     _, total, _, ended, steps = carry
     obs, actions, rewards, done_after = jax.tree.map(
         lambda x: jnp.swapaxes(x, 0, 1), records

@@ -144,19 +144,35 @@ def test_rollout_batch_records_the_first_and_summarises_the_rest():
     )
     np.testing.assert_array_equal(evaluated.steps, np.sum(rest.alive, axis=1))
     np.testing.assert_array_equal(evaluated.completed, rest.completed)
+
     # The noise in parts (as the loop passes it, the evaluation's apart) is
     # the concatenated noise, step by step: the same episodes, bit for bit.
-    in_parts = jax.jit(
-        lambda s, e: rollout_batch(
-            s, (e[:2], e[2:5], e[5:]), task, params, policy, SMALL.features, 3, 0.9
+    # So is the noise laid out time-major, [N, B_i, A], as the loop holds
+    # the evaluation's.
+    def batch_in_parts(s, e, time_major):
+        parts = (e[:2], e[2:5], e[5:])
+        if time_major:
+            parts = tuple(jnp.swapaxes(part, 0, 1) for part in parts)
+        return rollout_batch(
+            s,
+            parts,
+            task,
+            params,
+            policy,
+            SMALL.features,
+            3,
+            0.9,
+            time_major=time_major,
         )
-    )(starts, noise)
-    for got, want in zip(
-        jax.tree.leaves(in_parts),
-        jax.tree.leaves((recorded, evaluated)),
-        strict=True,
-    ):
-        np.testing.assert_array_equal(got, want)
+
+    for time_major in (False, True):
+        in_parts = jax.jit(batch_in_parts, static_argnums=2)(starts, noise, time_major)
+        for got, want in zip(
+            jax.tree.leaves(in_parts),
+            jax.tree.leaves((recorded, evaluated)),
+            strict=True,
+        ):
+            np.testing.assert_array_equal(got, want)
 
 
 def test_config_rejects_bad_layouts():

@@ -252,7 +252,13 @@ def dataset_flattening(nu0: jax.Array, rho: jax.Array, ages: jax.Array) -> jax.A
     ``nu0 = 0`` is NIW for every ``rho``.
     """
     rho = jnp.asarray(rho)
-    return nu0 * rho ** ages.astype(rho.dtype)
+    ages = ages.astype(rho.dtype)
+    # rho^age as exp(age log rho), the log taken once per rho: a pow per
+    # slot, at every iteration of every scenario and trial, was a tenth of
+    # the improver's time in a Fig. 6 cell (benchmarks/README.md,
+    # "Measurements behind code choices"). rho = 1 gives exactly 1.
+    decay = jnp.where(ages == 0, 1.0, jnp.exp(ages * jnp.log(rho)))
+    return nu0 * decay
 
 
 def best_episodes(em_weights: jax.Array, use: jax.Array, n: jax.Array) -> jax.Array:

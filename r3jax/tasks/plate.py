@@ -20,6 +20,7 @@ The paper does not state the initial-state distribution P_1. We draw
 parameters (``init_low``, ``init_high``) and are exposed in the YAML configs.
 """
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -38,6 +39,29 @@ class PlateParams(NamedTuple):
     action_cost: float | jax.Array = 0.1
     init_low: tuple | jax.Array = (-0.5, 0.0)  # P_1: lower corner of (x, xdot)
     init_high: tuple | jax.Array = (0.5, 0.0)  # P_1: upper corner of (x, xdot)
+
+
+#: ``sin``'s Taylor coefficients ``(-1)^i / (2i + 1)!`` up to ``x^13``.
+_SINE_COEFFICIENTS = tuple((-1) ** i / math.factorial(2 * i + 1) for i in range(7))
+
+
+def plate_sine(angle: jax.Array, action_limit) -> jax.Array:
+    """``sin(angle)`` for a plate angle ``|angle| <= action_limit <= pi/2``.
+
+    By the Taylor polynomial of degree 13, whose first omitted term is below
+    ``1e-9`` at ``pi/2``: within 1.1 float32 ulps of the exact sine on
+    ``|a| <= pi/4`` (``jnp.sin``: 0.56), without the argument reduction that
+    ``jnp.sin`` does for any ``x``. On the CPU that reduction was most of the
+    rollout's step, which is most of a Fig. 6 run (benchmarks/README.md,
+    "Measurements behind code choices"). A plate tilted past the vertical is
+    not this task: with ``action_limit > pi/2`` the sine is NaN.
+    """
+    x2 = angle * angle
+    *rest, last = _SINE_COEFFICIENTS
+    series = jnp.asarray(last, angle.dtype)
+    for coefficient in reversed(rest):
+        series = coefficient + x2 * series
+    return jnp.where(action_limit <= math.pi / 2, angle * series, jnp.nan)
 
 
 class PlateState(NamedTuple):
@@ -94,7 +118,8 @@ class Plate:
         x, xdot = state.position, state.velocity  # [1] each
         angle = jnp.clip(action, -params.action_limit, params.action_limit)
         drag = -(params.friction / params.mass) * xdot
-        xdot_next = xdot + params.dt * (drag - params.gravity * jnp.sin(angle))
+        sine = plate_sine(angle, params.action_limit)
+        xdot_next = xdot + params.dt * (drag - params.gravity * sine)
         x_next = x + xdot_next * params.dt
         q = jnp.asarray(params.state_cost, x.dtype)
         state_cost = q[0] * x_next**2 + q[1] * xdot_next**2  # s'^T diag(q) s'

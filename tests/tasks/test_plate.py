@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from r3jax.tasks.plate import Plate, PlateState
+from r3jax.tasks.plate import Plate, PlateState, plate_sine
 
 TASK = Plate()
 PARAMS = TASK.default_params()
@@ -32,6 +32,23 @@ def test_action_is_clipped_to_the_plate_range():
     limit = TASK.step(_state(0.0, 0.0), jnp.array([math.pi / 4]), PARAMS)
     np.testing.assert_allclose(clipped.obs, limit.obs, rtol=1e-7)
     np.testing.assert_allclose(clipped.reward, limit.reward, rtol=1e-7)
+
+
+def test_plate_sine_is_the_sine_to_float_rounding():
+    # Every plate angle up to a quarter turn, against the float64 sine: the
+    # polynomial stays within a few float32 ulps (jnp.sin: one).
+    for limit, ulps in ((math.pi / 4, 1.5), (math.pi / 2, 3.0)):
+        angle = np.linspace(-limit, limit, 100_001, dtype=np.float32)
+        exact = np.sin(angle.astype(np.float64))
+        got = np.asarray(jax.jit(plate_sine)(jnp.asarray(angle), limit))
+        ulp = np.spacing(np.abs(exact).astype(np.float32)).astype(np.float64)
+        assert np.max(np.abs(got - exact) / ulp) <= ulps
+    # A plate tilted past the vertical is not the task: NaN, not a wrong sine.
+    assert np.isnan(plate_sine(jnp.float32(0.1), 2.0))
+    nxt = TASK.step(
+        _state(0.0, 0.0), jnp.array([0.1]), PARAMS._replace(action_limit=2.0)
+    )
+    assert np.isnan(nxt.obs).any()
 
 
 def test_reset_draws_from_the_documented_range():

@@ -157,9 +157,11 @@ def rollout_batch(
         eps = jnp.concatenate(eps_parts) if len(eps_parts) > 1 else eps_parts[0]
         action, next_state = act(state, eps, policy)
         done = episode_done(next_state)
-        record = jax.tree.map(
-            lambda x: x[:r], (state.obs, action, next_state.reward, done)
-        )
+        # The recorded episodes' observations from their own states: a task
+        # whose obs is computed (the plate's stacks two leaves) then builds
+        # the whole batch's only inside the policy's fused mean action.
+        recorded = jax.tree.map(lambda x: x[:r], state)
+        record = (recorded.obs, *(x[:r] for x in (action, next_state.reward, done)))
         steps = steps + (~ended).astype(steps.dtype)
         total = total + discount * next_state.reward[r:]
         carry = (next_state, total, discount * gamma, ended | done[r:], steps)

@@ -11,13 +11,18 @@ added up (:func:`floor_seconds`). Two counts:
   growing buffer), IWCV only in the scenarios that choose ``nu``, the
   evaluation draws once per run. This is the floor ``plate_sweep.py``
   reports the run phase against; it does not depend on how r3jax computes.
+  Each sine of the plate's dynamics is priced at ``jnp.sin``'s throughput.
+  r3jax computes it by a polynomial valid on the clipped plate angle
+  (``r3jax.tasks.plate.plate_sine``), about twice as fast, so the lean floor
+  is also given with the sine priced at that polynomial's measured
+  throughput (``lean_plate_sine``): the harder floor, for the same work.
 * *as computed*: what r3jax's program does today: every buffer operation over
   the fixed capacity ``L_max M`` (masked slots included), IWCV in every
   scenario.
 
 :func:`xla_cost_check` compares the IWCV count with XLA's own cost analysis.
 
-``python benchmarks/floor.py [--set KEY=VALUE ...]`` prints both floors of
+``python benchmarks/floor.py [--set KEY=VALUE ...]`` prints the floors of
 every cell of ``configs/fig6.yaml`` and, as its last line, one JSON object
 (``--peaks-only``: the peaks alone).
 """
@@ -36,6 +41,7 @@ import jax.numpy as jnp  # noqa: E402
 import r3jax  # noqa: E402
 from benchmarks.timing import ROOT, call_times  # noqa: E402
 from r3jax.runner.config import load  # noqa: E402
+from r3jax.tasks.plate import plate_sine  # noqa: E402
 
 CONFIG = ROOT / "configs" / "fig6.yaml"
 
@@ -239,6 +245,8 @@ def measure_peaks(repeats: int = 5) -> dict[str, float]:
         "exp": lambda v: jnp.exp(-v),
         "log": lambda v: jnp.log(v + 1.0),
         "sin": lambda v: jnp.sin(v + 1.0),
+        # The plate's own sine of its clipped angle (|a| <= pi/4).
+        "plate_sine": lambda v: plate_sine(v - 0.5, jnp.pi / 4),
     }
     for name, op in unary.items():
         rates = []
@@ -256,25 +264,36 @@ def measure_peaks(repeats: int = 5) -> dict[str, float]:
     return peaks
 
 
-def floor_seconds(counts: dict[str, float], peaks: dict[str, float]) -> dict:
-    """Seconds each kind of work needs at the measured peaks, and their sum."""
+#: How a floor prices each sine of the plate's dynamics: at ``jnp.sin``'s
+#: throughput (the work, however it is computed), or at that of the
+#: polynomial r3jax evaluates on the clipped angle (``plate_sine``).
+SINE_PEAKS = {"jnp.sin": "sin_per_s", "plate_sine": "plate_sine_per_s"}
+
+
+def floor_seconds(
+    counts: dict[str, float], peaks: dict[str, float], sine: str = "jnp.sin"
+) -> dict:
+    """Seconds each kind of work needs at the measured peaks, and their sum
+    (``sine``: a key of :data:`SINE_PEAKS`)."""
     parts = {
         "flops": counts["flops"] / peaks["matmul_flops"],
         "exp": counts["exp"] / peaks["exp_per_s"],
         "log": counts["log"] / peaks["log_per_s"],
-        "sin": counts["sin"] / peaks["sin_per_s"],
+        "sin": counts["sin"] / peaks[SINE_PEAKS[sine]],
         "normal": counts["normal"] / peaks["normal_per_s"],
         "uniform": counts["uniform"] / peaks["uniform_per_s"],
     }
     return {"parts": parts, "total": sum(parts.values())}
 
 
-def sweep_floor(config, peaks: dict[str, float], lean: bool) -> dict:
+def sweep_floor(
+    config, peaks: dict[str, float], lean: bool, sine: str = "jnp.sin"
+) -> dict:
     """Floor seconds of every cell of ``config``, by cell and in all."""
     cells = {}
     for m in config.episodes:
         counts = total_counts(cell_counts(config, m, lean))
-        cells[f"M{m}"] = floor_seconds(counts, peaks)["total"]
+        cells[f"M{m}"] = floor_seconds(counts, peaks, sine)["total"]
     return {"cells": cells, "total": sum(cells.values())}
 
 
@@ -294,12 +313,13 @@ def main() -> None:
     result = {
         "peaks": peaks,
         "lean": sweep_floor(config, peaks, lean=True),
+        "lean_plate_sine": sweep_floor(config, peaks, lean=True, sine="plate_sine"),
         "as_computed": sweep_floor(config, peaks, lean=False),
         "xla_cost_check_iwcv": {
             f"M{m}": xla_cost_check(config, m) for m in config.episodes
         },
     }
-    for name in ("lean", "as_computed"):
+    for name in ("lean", "lean_plate_sine", "as_computed"):
         cells = "  ".join(f"{c} {s:.4f} s" for c, s in result[name]["cells"].items())
         print(f"floor ({name}): {cells}  total {result[name]['total']:.4f} s")
     print(json.dumps(result))

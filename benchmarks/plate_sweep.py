@@ -23,7 +23,10 @@ warm run's ``summary.json``, and the wall time during which any cell ran, from
 the run's timeline (``summary.json["timing"]["timeline"]``, :func:`run_phase`;
 cells compile side by side on a CPU). That wall time,
 over the arithmetic floor of the work R^3 needs (``floor.py``, lean: priced
-at this machine's peaks on one JAX device), is ``run_over_floor_T``. The
+at this machine's peaks on one JAX device), is ``run_over_floor_T``; over the
+same floor with each plate sine priced at the throughput of the polynomial
+r3jax evaluates (``plate_sine``, instead of ``jnp.sin``'s), it is
+``run_over_floor_plate_sine_T``. The
 peaks are measured in a process of their own in every round, alternated
 with the commands, and the floor takes each peak's best over all rounds and
 trial counts: on a shared machine the peaks vary by a third from one
@@ -214,6 +217,12 @@ def with_floor(result: dict, trials: int, quick: bool, peaks: dict) -> dict:
     result["floor_lean_s"] = lean["total"]
     result["floor_lean_cells_s"] = lean["cells"]
     result["run_over_floor"] = result["run_phase_warm_s"] / lean["total"]
+    # The same work with each plate sine priced as r3jax computes it.
+    poly = floor.sweep_floor(
+        load(CONFIG, sets_for(trials, quick)), peaks, lean=True, sine="plate_sine"
+    )
+    result["floor_lean_plate_sine_s"] = poly["total"]
+    result["run_over_floor_plate_sine"] = result["run_phase_warm_s"] / poly["total"]
     return result
 
 
@@ -231,6 +240,8 @@ def print_table(results: dict) -> None:
         ("NumPy scoring all / r3jax, cold", "numpy_score_fixed_over_r3jax_cold", "x"),
         ("NumPy scoring all / r3jax, warm", "numpy_score_fixed_over_r3jax_warm", "x"),
         ("r3jax run phase / floor", "run_over_floor", "x"),
+        ("floor, sine as plate_sine", "floor_lean_plate_sine_s", "s"),
+        ("r3jax run phase / that floor", "run_over_floor_plate_sine", "x"),
     )
     print(f"{'':34s}" + "".join(f"{f'T = {t}':>12s}" for t in results))
     for label, key, unit in rows:
@@ -267,6 +278,7 @@ def main() -> None:
             "numpy_score_fixed_over_r3jax_cold",
             "numpy_score_fixed_over_r3jax_warm",
             "run_over_floor",
+            "run_over_floor_plate_sine",
         ):
             line[f"{key}_{t}"] = result[key]
         for key in ("r3jax_cold_s", "r3jax_warm_s", "numpy_s", "numpy_score_fixed_s"):

@@ -13,8 +13,9 @@ added up (:func:`floor_seconds`). Two counts:
   reports the run phase against; it does not depend on how r3jax computes.
   Each sine of the plate's dynamics is priced at ``jnp.sin``'s throughput.
   r3jax computes it by a polynomial valid on the clipped plate angle
-  (``r3jax.tasks.plate.plate_sine``), about twice as fast, so the lean floor
-  is also given with the sine priced at that polynomial's measured
+  (``r3jax.tasks.plate.plate_sine``), faster than ``jnp.sin`` (about 12x in
+  :func:`measure_peaks`, about 2x inside the rollout's step), so the lean
+  floor is also given with the sine priced at that polynomial's measured
   throughput (``lean_plate_sine``): the harder floor, for the same work.
 * *as computed*: what r3jax's program does today: every buffer operation over
   the fixed capacity ``L_max M`` (masked slots included), IWCV in every

@@ -213,14 +213,13 @@ def measure(trials: int, rounds: int, quick: bool, peak_samples: list) -> dict:
 
 def with_floor(result: dict, trials: int, quick: bool, peaks: dict) -> dict:
     """``result`` with the floor of its sweep at ``peaks`` and the ratio to it."""
-    lean = floor.sweep_floor(load(CONFIG, sets_for(trials, quick)), peaks, lean=True)
+    config = load(CONFIG, sets_for(trials, quick))
+    lean = floor.sweep_floor(config, peaks, lean=True)
     result["floor_lean_s"] = lean["total"]
     result["floor_lean_cells_s"] = lean["cells"]
     result["run_over_floor"] = result["run_phase_warm_s"] / lean["total"]
     # The same work with each plate sine priced as r3jax computes it.
-    poly = floor.sweep_floor(
-        load(CONFIG, sets_for(trials, quick)), peaks, lean=True, sine="plate_sine"
-    )
+    poly = floor.sweep_floor(config, peaks, lean=True, sine="plate_sine")
     result["floor_lean_plate_sine_s"] = poly["total"]
     result["run_over_floor_plate_sine"] = result["run_phase_warm_s"] / poly["total"]
     return result

@@ -2,6 +2,6 @@
 
 import sys
 
-from r3jax.runner.cli import main
+from r3jax.runner.cli import command
 
-sys.exit(main())
+sys.exit(command())

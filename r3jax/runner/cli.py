@@ -7,6 +7,7 @@ the next run resumes from them), 1 for anything else.
 
 import argparse
 import contextlib
+import gc
 import os
 import sys
 import time
@@ -332,5 +333,23 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def command(argv: list[str] | None = None) -> int:
+    """The ``r3jax`` command and ``python -m r3jax``: :func:`main`, then a quick
+    exit.
+
+    Python's shutdown ends with a full pass of the cyclic garbage collector
+    over every object still alive, and JAX's modules and caches hold millions:
+    about half a second of a 6-second warm run (benchmarks/README.md). By the
+    time :func:`main` returns, every result is written and closed and the run
+    directory's lock released, so nothing waits on that pass: ``gc.freeze()``
+    moves every live object out of the collector's reach and the process ends
+    without it. Only the command does this; :func:`main` called from a user's
+    code (or a test) leaves the collector alone.
+    """
+    status = main(argv)
+    gc.freeze()
+    return status
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(command())

@@ -440,7 +440,10 @@ def _validate_optimizer(optimizer: dict, fail) -> None:
             f"unknown key (known: {', '.join(OPTIMIZER_KEYS)})",
         )
     name = optimizer.get("name", DEFAULT_OPTIMIZER["name"])
-    if not isinstance(name, str) or optimizer_factory(name) is None:
+    # The default is known to be one; checking it would import optax (0.2 s)
+    # into every run, though only gradient learners use an optimiser.
+    default = name == DEFAULT_OPTIMIZER["name"]
+    if not default and (not isinstance(name, str) or optimizer_factory(name) is None):
         fail(
             "optimizer.name",
             f"{shown(name)} is not an optax optimiser taking a learning_rate "

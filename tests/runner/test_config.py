@@ -5,7 +5,14 @@ from pathlib import Path
 import pytest
 
 from r3jax.runner import safe_yaml
-from r3jax.runner.config import ConfigError, IteratedConfig, load, to_mapping
+from r3jax.runner.config import (
+    DEFAULT_OPTIMIZER,
+    ConfigError,
+    IteratedConfig,
+    load,
+    optimizer_factory,
+    to_mapping,
+)
 
 CONFIGS = sorted((Path(__file__).parents[2] / "configs").glob("*.yaml"))
 
@@ -22,6 +29,12 @@ def test_every_shipped_config_loads(path):
     assert load(path) == config
     mapping = to_mapping(config)
     assert mapping["experiment"] == config.experiment
+
+
+def test_the_default_optimizer_is_one_the_check_would_accept():
+    # Validation skips the default (so that a run without gradient learners
+    # never imports optax); that holds only while the default is valid.
+    assert optimizer_factory(DEFAULT_OPTIMIZER["name"]) is not None
 
 
 def _write(tmp_path, text, name="bad.yaml"):

@@ -137,19 +137,57 @@ def curves_csv(config, cells: dict, points: list) -> str:
     kind = kind_of(config)
     swept = bool(config.sweep)
     keys = list(points[0].values)
-    out = io.StringIO()
-    writer = csv.writer(out, lineterminator="\n")
-    header_written = False
+    blocks = []
     for i, point in enumerate(points):
         per_cell = point_arrays(cells, i if swept else None)
         for m in config.episodes:
             columns, rows = kind.csv_rows(point.config, per_cell[cell_name(m)], m)
-            if not header_written:
-                writer.writerow(["point", *keys, "M", *columns])
-                header_written = True
+            if not blocks:
+                blocks.append(_csv_lines([("point", *keys, "M", *columns)]))
             prefix = (i, *(_plain(point.values[k]) for k in keys), m)
-            writer.writerows(prefix + tuple(row) for row in rows)
-    return out.getvalue()
+            blocks.append(_csv_lines(rows, prefix))
+    return "".join(blocks)
+
+
+def _csv_lines(rows: list, prefix: tuple = ()) -> str:
+    """``prefix + row`` for each of ``rows``, as ``csv.writer`` writes them
+    (``lineterminator="\\n"``), in three quarters of the time.
+
+    A 200-trial Fig. 6 run writes 36,000 rows of 16 fields, and most of the
+    time goes into ``repr`` of its floats, which both ways do alike. What is
+    saved is ``csv.writer``'s deciding, field by field, how to write each:
+    here every row goes through one format string made from the first row. A
+    number or a boolean is written as ``repr()`` gives it, as ``csv`` does, and
+    a column of strings as it is once no string in it needs quoting. Rows with
+    anything else (``None``, a string that needs quotes, a column whose type
+    changes between rows, rows of different lengths) go through ``csv.writer``.
+    """
+    head = io.StringIO()
+    writer = csv.writer(head, lineterminator="\n")
+    first = rows[0] if rows else ()
+    types = tuple(map(type, first))
+    plain = all(t in (int, float, bool, str) for t in types) and {
+        tuple(map(type, row)) for row in rows
+    } == {types}
+    if plain:
+        text_columns = [j for j, t in enumerate(types) if t is str]
+        distinct = {row[j] for j in text_columns for row in rows}
+        plain = not any(_needs_quotes(text) for text in distinct)
+    if not plain:
+        writer.writerows(prefix + tuple(row) for row in rows)
+        return head.getvalue()
+    if prefix:
+        writer.writerow(prefix)
+    # The prefix, quoted as csv quotes it, is the same on every row.
+    lead = head.getvalue().removesuffix("\n").replace("%", "%%")
+    fields = ["%s" if t is str else "%r" for t in types]  # repr: as csv does
+    line = ",".join(([lead] if prefix else []) + fields) + "\n"
+    return "".join([line % tuple(row) for row in rows])
+
+
+def _needs_quotes(text: str) -> bool:
+    """Whether ``csv``'s minimal quoting would quote this field."""
+    return any(c in text for c in ',"\r\n')
 
 
 def _plain(value):

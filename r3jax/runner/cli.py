@@ -334,18 +334,21 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def command(argv: list[str] | None = None) -> int:
-    """The ``r3jax`` command and ``python -m r3jax``: :func:`main`, then a quick
-    exit.
+    """The ``r3jax`` command and ``python -m r3jax``: :func:`main`, with the
+    cyclic garbage collector kept off what lives until the process ends.
 
-    Python's shutdown ends with a full pass of the cyclic garbage collector
-    over every object still alive, and JAX's modules and caches hold millions:
-    about half a second of a 6-second warm run (benchmarks/README.md). By the
-    time :func:`main` returns, every result is written and closed and the run
-    directory's lock released, so nothing waits on that pass: ``gc.freeze()``
-    moves every live object out of the collector's reach and the process ends
-    without it. Only the command does this; :func:`main` called from a user's
-    code (or a test) leaves the collector alone.
+    The collector's full passes walk every tracked object, and JAX's modules
+    hold millions. ``gc.freeze()`` moves every object alive now out of its
+    reach: first the modules imported so far (JAX's among them), which the
+    process keeps to its end anyway, so that the collections during a run
+    walk only what the run made; then, once :func:`main` has returned, with
+    every result written and closed and the run directory's lock released,
+    everything, so that Python's shutdown skips its final full pass (about
+    half a second of a 6-second warm run; benchmarks/README.md). Only the
+    command does this: :func:`main` called from a user's code (or a test)
+    leaves the collector alone.
     """
+    gc.freeze()
     status = main(argv)
     gc.freeze()
     return status

@@ -144,13 +144,13 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
     return str(path)
 
 
-def run(args) -> int:
+def run(args, draw_apart: bool = False) -> int:
     # The run directory's lock is held until the run ends, however it ends.
     with contextlib.ExitStack() as resources:
-        return _run(args, resources)
+        return _run(args, resources, draw_apart)
 
 
-def _run(args, resources: contextlib.ExitStack) -> int:
+def _run(args, resources: contextlib.ExitStack, draw_apart: bool) -> int:
     start = time.perf_counter()
     # Before anything starts JAX's backend: the XLA flags, the distributed
     # runtime and the number of CPU devices are all read then.
@@ -168,6 +168,10 @@ def _run(args, resources: contextlib.ExitStack) -> int:
     )
     parallel.request_devices(config.devices, num_processes, config.trials)
     writer = parallel.is_writer()
+    # Started first, so that it imports matplotlib while the cells compile.
+    drawer = plots.DrawingProcess() if writer and draw_apart else None
+    if drawer is not None:
+        resources.callback(drawer.close)
 
     def report(message):
         if writer and not args.quiet:
@@ -247,10 +251,13 @@ def _run(args, resources: contextlib.ExitStack) -> int:
             if begin >= start
         ],
     }
+    figures = plots.figures(config, result)
+    if drawer is not None:
+        drawer.submit(figures)  # drawn there while the arrays are written here
     pngs = directory.finish(
         cells,
         result,
-        lambda path: plots.plot(config, result, path),
+        lambda path: plots.write(figures, path, drawer),
         summary.curves_csv(config, cells, points),
     )
     report(
@@ -317,10 +324,16 @@ def for_each_cell(run_one, pending: list[int], workers: int) -> None:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, draw_apart: bool = False) -> int:
+    """Run the command line ``argv``; returns the exit status.
+
+    ``draw_apart``: draw the PNGs in a process of their own
+    (:class:`r3jax.runner.plots.DrawingProcess`), as the command does; by
+    default they are drawn here, with this process's matplotlib settings.
+    """
     args = _parser().parse_args(argv)
     try:
-        return run(args)
+        return run(args, draw_apart)
     except (ConfigError, RunDirectoryError) as error:
         print(f"r3jax: error: {error}", file=sys.stderr)
         return 2
@@ -334,8 +347,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def command(argv: list[str] | None = None) -> int:
-    """The ``r3jax`` command and ``python -m r3jax``: :func:`main`, with the
-    cyclic garbage collector kept off what lives until the process ends.
+    """The ``r3jax`` command and ``python -m r3jax``: :func:`main`, drawing
+    apart, with the cyclic garbage collector kept off what lives until the
+    process ends.
 
     The collector's full passes walk every tracked object, and JAX's modules
     hold millions. ``gc.freeze()`` moves every object alive now out of its
@@ -349,7 +363,7 @@ def command(argv: list[str] | None = None) -> int:
     leaves the collector alone.
     """
     gc.freeze()
-    status = main(argv)
+    status = main(argv, draw_apart=True)
     gc.freeze()
     return status
 

@@ -1,24 +1,32 @@
 """PNG figures in the style of the paper's: trial means with standard-error bands.
 
 A kind describes its figures as :class:`Panel` s of :class:`Curve` s
-(:mod:`r3jax.runner.kinds`); this module draws them. Without a sweep each
-panel is one PNG, ``<experiment>_<panel>.png``. With a sweep each panel is
-one PNG holding a subplot per point, and a sweep over two keys in ``grid``
-mode also gets heat maps of the kind's headline numbers, each cell
-annotated with its mean and standard error.
+(:mod:`r3jax.runner.kinds`); this module lays them out (:func:`figures`) and
+:mod:`r3jax.runner.drawing` draws them. Without a sweep each panel is one
+PNG, ``<experiment>_<panel>.png``. With a sweep each panel is one PNG holding
+a subplot per point, and a sweep over two keys in ``grid`` mode also gets
+heat maps of the kind's headline numbers, each cell annotated with its mean
+and standard error.
+
+The ``r3jax`` command draws in a process of its own (:class:`DrawingProcess`),
+started as the run begins: matplotlib's import and the drawing take about a
+second of a warm 200-trial Fig. 6 run, and the second core is idle while
+this process traces and loads its programs, and while it writes the arrays.
 """
 
+import json
 import math
+import subprocess
+import sys
+import threading
+import warnings
 from pathlib import Path
 from typing import Any, NamedTuple
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from r3jax.runner.store import atomic_write  # noqa: E402
+from r3jax.runner import drawing
+from r3jax.runner.store import atomic_write
 
 STYLE = {
     "NIW": dict(color="tab:blue", marker="o", label=r"$\nu=0$ (NIW)"),
@@ -64,101 +72,183 @@ def band_label(trials: int) -> str:
     return f"bands: ± 1 s.e. over {trials} trials"
 
 
-def _draw(ax, panel: Panel, title: str) -> None:
-    ax.set_title(title, fontsize=9)
-    ax.set_xlabel(panel.xlabel)
-    ax.set_ylabel(panel.ylabel)
-    ax.grid(alpha=0.3)
-    for curve in panel.curves:
-        mean, se = np.asarray(curve.mean, float), np.asarray(curve.se, float)
-        ax.plot(curve.x, mean, markersize=4, **curve.style)
-        ax.fill_between(
-            curve.x,
-            mean - se,
-            mean + se,
-            color=curve.style.get("color"),
-            alpha=0.2,
-            linewidth=0,
-        )
-    ax.legend(fontsize=7, title=panel.band, title_fontsize=7)
-
-
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=110))
-    plt.close(fig)
-    return path
-
-
-def plot(config, summary: dict, out_dir: Path) -> list[Path]:
-    """Write the run's PNGs into ``out_dir``; returns their paths."""
+def figures(config, summary: dict) -> list[tuple[str, dict]]:
+    """Every PNG of a run: its file name and its figure
+    (:mod:`r3jax.runner.drawing`'s plain-data description)."""
     from r3jax.runner.kinds import KINDS
     from r3jax.runner.summary import per_point_summaries
     from r3jax.runner.sweep import point_label
 
-    out_dir = Path(out_dir)
     kind = KINDS[summary["kind"]]
     experiment, trials = summary["experiment"], summary["trials"]
+    heading = f"{experiment} ({summary['task']})"
     summaries = per_point_summaries(summary)
     per_point = [kind.panels(config, s, trials) for s in summaries]
-    paths = []
+    out = []
     points = summary["points"]
     for index, panel in enumerate(per_point[0]):
+        name = f"{experiment}_{panel.name}.png"
         if len(points) == 1 and not points[0]:
-            fig, ax = plt.subplots(figsize=(5.0, 3.6))
-            _draw(ax, panel, f"{experiment} ({summary['task']}): {panel.title}")
-        else:
-            cols = min(len(points), 4)
-            rows = math.ceil(len(points) / cols)
-            fig, axes = plt.subplots(
-                rows, cols, figsize=(4.2 * cols, 3.3 * rows), squeeze=False
-            )
-            for ax, point, panels in zip(axes.flat, points, per_point, strict=False):
-                _draw(ax, panels[index], point_label(point))
-            for ax in axes.flat[len(points) :]:
-                ax.set_visible(False)
-            fig.suptitle(f"{experiment} ({summary['task']}): {panel.title}")
-        paths.append(_save(fig, out_dir / f"{experiment}_{panel.name}.png"))
+            axes = [_panel(panel, f"{heading}: {panel.title}")]
+            out.append((name, drawing.figure((5.0, 3.6), 1, 1, None, axes)))
+            continue
+        cols = min(len(points), 4)
+        rows = math.ceil(len(points) / cols)
+        axes = [
+            _panel(panels[index], point_label(point))
+            for point, panels in zip(points, per_point, strict=True)
+        ]
+        size = (4.2 * cols, 3.3 * rows)
+        suptitle = f"{heading}: {panel.title}"
+        out.append((name, drawing.figure(size, rows, cols, suptitle, axes)))
     if config.sweep:
         for panel in kind.sweep_panels(config, summary, trials):
-            fig, ax = plt.subplots(figsize=(6.4, 4.4))
-            _draw(ax, panel, f"{experiment} ({summary['task']}): {panel.title}")
-            paths.append(_save(fig, out_dir / f"{experiment}_{panel.name}.png"))
-    axes = summary.get("sweep_axes", [])
-    if len(axes) == 2 and config.sweep_mode == "grid":
+            axes = [_panel(panel, f"{heading}: {panel.title}")]
+            figure = drawing.figure((6.4, 4.4), 1, 1, None, axes)
+            out.append((f"{experiment}_{panel.name}.png", figure))
+    sweep_axes = summary.get("sweep_axes", [])
+    if len(sweep_axes) == 2 and config.sweep_mode == "grid":
+        (row_name, rows), (col_name, cols) = sweep_axes
         for name, title, mean, se in kind.heat_maps(config, summaries):
-            paths.append(
-                _heat_map(
-                    out_dir / f"{experiment}_heat_{name}.png",
-                    f"{experiment}: {title}",
-                    axes,
-                    mean,
-                    se,
-                    trials,
-                )
+            figure = drawing.heat_map(
+                f"{experiment}: {title}",
+                row_name,
+                [str(value) for value in rows],
+                col_name,
+                [str(value) for value in cols],
+                np.asarray(mean, float).tolist(),
+                None if se is None else np.asarray(se, float).tolist(),
+                trials,
             )
+            out.append((f"{experiment}_heat_{name}.png", figure))
+    return out
+
+
+def _panel(panel: Panel, title: str) -> dict:
+    curves = [
+        {
+            "x": np.asarray(curve.x).tolist(),
+            "mean": np.asarray(curve.mean, float).tolist(),
+            "se": np.asarray(curve.se, float).tolist(),
+            "style": dict(curve.style),
+        }
+        for curve in panel.curves
+    ]
+    return drawing.panel(title, panel.xlabel, panel.ylabel, panel.band, curves)
+
+
+def plot(config, summary: dict, out_dir: Path) -> list[Path]:
+    """Draw the run's PNGs into ``out_dir``, here; returns their paths."""
+    return write(figures(config, summary), out_dir)
+
+
+def write(named: list[tuple[str, dict]], out_dir: Path, process=None) -> list[Path]:
+    """Write the PNGs of :func:`figures` into ``out_dir``; returns their paths.
+
+    ``process``: a :class:`DrawingProcess` given these figures
+    (:meth:`DrawingProcess.submit`), whose PNGs are used if it drew them all;
+    otherwise they are drawn here.
+    """
+    pngs = process.pngs(len(named)) if process is not None else None
+    if pngs is None:
+        pngs = [drawing.png(figure) for _, figure in named]
+    paths = []
+    for (name, _), data in zip(named, pngs, strict=True):
+        path = Path(out_dir) / name
+        atomic_write(path, lambda f, data=data: f.write(data))
+        paths.append(path)
     return paths
 
 
-def _heat_map(path, title, axes, mean, se, trials) -> Path:
-    """A grid sweep's headline number over its two axes, annotated.
+class DrawingProcess:
+    """:mod:`r3jax.runner.drawing` run as a script, to draw a run's PNGs.
 
-    Grid points are row-major over the axes: point ``i`` is row ``i // C``,
-    column ``i % C``.
+    Started as the run begins, it imports matplotlib while the run traces,
+    loads and runs its programs; given the figures (:meth:`submit`), it draws
+    them while this process writes the arrays and the curves. Should it fail
+    to start, fail or hang, :meth:`pngs` says so (``None``, with a warning)
+    and :func:`plot` draws here: a run never loses a figure to it. The
+    process reads its figures from a pipe, so it ends, with nothing drawn,
+    when this one does.
     """
-    (row_name, rows), (col_name, cols) = axes
-    grid = np.asarray(mean, float).reshape(len(rows), len(cols))
-    fig, ax = plt.subplots(figsize=(1.3 * len(cols) + 2.5, 1.0 * len(rows) + 1.8))
-    image = ax.imshow(grid, cmap="viridis", aspect="auto")
-    for i in range(grid.size):
-        r, c = divmod(i, len(cols))
-        note = f"{mean[i]:.3g}" + ("" if se is None else f"\n±{se[i]:.2g}")
-        ax.text(c, r, note, ha="center", va="center", fontsize=7, color="white")
-    ax.set_xticks(range(len(cols)), cols, fontsize=7)
-    ax.set_yticks(range(len(rows)), rows, fontsize=7)
-    ax.set_xlabel(col_name.removeprefix("task_params."))
-    ax.set_ylabel(row_name.removeprefix("task_params."))
-    caption = "" if se is None else f" (± 1 s.e. over {trials} trials)"
-    ax.set_title(title + caption, fontsize=8)
-    fig.colorbar(image, ax=ax)
-    return _save(fig, path)
+
+    #: Seconds to wait for the PNGs before drawing them here instead.
+    TIMEOUT = 300.0
+    #: ``-P``: the script's folder (this package's) stays off ``sys.path``, so
+    #: that none of its modules shadows one that matplotlib imports.
+    COMMAND = (sys.executable, "-P", drawing.__file__)
+
+    def __init__(self):
+        self._result = None  # (stdout, stderr) once the process has ended
+        self._thread = None
+        self._failure = "no output"
+        try:
+            self._process = subprocess.Popen(
+                self.COMMAND,
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+            )
+        except (OSError, ValueError) as error:
+            self._process, self._failure = None, f"cannot start it ({error})"
+
+    def submit(self, named: list[tuple[str, dict]]) -> None:
+        """Hand the process the figures of :func:`figures`; returns at once."""
+        if self._process is None:
+            return
+        payload = json.dumps([figure for _, figure in named]).encode()
+        self._thread = threading.Thread(
+            target=self._communicate, args=(payload,), daemon=True
+        )
+        self._thread.start()
+
+    def _communicate(self, payload: bytes) -> None:
+        try:
+            self._result = self._process.communicate(payload, timeout=self.TIMEOUT)
+        except subprocess.TimeoutExpired:
+            self._failure = f"no PNGs after {self.TIMEOUT:.0f} s"
+        except OSError as error:
+            self._failure = str(error)
+
+    def pngs(self, count: int) -> list[bytes] | None:
+        """The ``count`` PNGs of the submitted figures, or ``None`` (with a
+        warning saying why) if the process did not draw them all."""
+        if self._process is not None and self._thread is not None:
+            self._thread.join()
+            if self._result is not None:
+                out, err = self._result
+                pngs = _split_pngs(out)
+                if self._process.returncode == 0 and len(pngs) == count:
+                    return pngs
+                last = err.decode(errors="replace").strip().splitlines()[-1:]
+                self._failure = (
+                    f"exit status {self._process.returncode}, {len(pngs)} of "
+                    f"{count} PNGs" + (f": {last[0]}" if last else "")
+                )
+        elif self._process is not None:
+            self._failure = "it was given no figures"
+        warnings.warn(
+            f"r3jax: the drawing process failed ({self._failure}); drawing here",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        self.close()
+        return None
+
+    def close(self) -> None:
+        """End the process if it still runs (a run that ends early)."""
+        if self._process is not None and self._process.poll() is None:
+            self._process.kill()
+            self._process.wait()
+
+
+def _split_pngs(out: bytes) -> list[bytes]:
+    """The PNGs of the drawing process's output: each after its 8-byte length."""
+    pngs, at = [], 0
+    while at + 8 <= len(out):
+        size = int.from_bytes(out[at : at + 8], "big")
+        if at + 8 + size > len(out):
+            break
+        pngs.append(out[at + 8 : at + 8 + size])
+        at += 8 + size
+    return pngs

@@ -396,6 +396,7 @@ def test_smoke_config_through_the_console_command(tmp_path, cache_dir):
     summary = json.loads((tmp_path / "smoke" / "summary.json").read_text())
     assert summary["experiment"] == "smoke"
     assert (tmp_path / "smoke" / "smoke_M5.png").read_bytes().startswith(PNG_MAGIC)
+    assert "drawing process failed" not in result.stderr  # drawn apart
 
 
 def test_chunked_run_matches_the_whole_run(fig6_run, run, tmp_path):

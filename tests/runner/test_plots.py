@@ -1,10 +1,13 @@
 """Every figure says what its bands are: panels in their legends, heat maps
-in their titles; for both kinds, with and without a sweep."""
+in their titles; for both kinds, with and without a sweep. The drawing
+process draws the same PNGs, and a failed one leaves the drawing here."""
+
+import sys
 
 import numpy as np
 import pytest
 
-from r3jax.runner import plots, summary
+from r3jax.runner import drawing, plots, summary
 from r3jax.runner.config import load
 from r3jax.runner.experiments import make_points, make_task
 
@@ -42,12 +45,8 @@ def _cells(config, points):
     return {"M5": arrays}
 
 
-@pytest.mark.parametrize(
-    "text", [ONE_STEP, ITERATED, ONE_STEP + SWEEP, ITERATED + SWEEP]
-)
-def test_every_figure_says_its_bands_are_one_standard_error(
-    tmp_path, monkeypatch, text
-):
+def _figures(tmp_path, text):
+    """The config of ``text`` (7 trials) and the figures of a run of it."""
     path = tmp_path / "plots.yaml"
     path.write_text(text + "trials: 7\n")
     config = load(path)
@@ -55,20 +54,24 @@ def test_every_figure_says_its_bands_are_one_standard_error(
     points = make_points(config, task)
     result = summary.summarise(config, task, _cells(config, points), points)
     result["trials"] = config.trials
-    legends, titles = [], []
+    return config, plots.figures(config, result)
 
-    def keep(fig, path):
-        for ax in fig.axes:
+
+@pytest.mark.parametrize(
+    "text", [ONE_STEP, ITERATED, ONE_STEP + SWEEP, ITERATED + SWEEP]
+)
+def test_every_figure_says_its_bands_are_one_standard_error(tmp_path, text):
+    config, named = _figures(tmp_path, text)
+    legends, titles = [], []
+    for _, figure in named:
+        for ax in drawing.draw(figure).axes:
             if ax.get_legend() is not None:
                 legends.append(ax.get_legend().get_title().get_text())
             elif ax.get_images():
                 titles.append(ax.get_title())
-        plots.plt.close(fig)
-        return path
-
-    monkeypatch.setattr(plots, "_save", keep)
-    paths = plots.plot(config, result, tmp_path)
-    assert paths and legends
+    paths = plots.write(named[:1], tmp_path)
+    assert [path.name for path in paths] == [named[0][0]] and legends
+    assert paths[0].read_bytes().startswith(b"\x89PNG")
     assert all(text.startswith("bands: ± 1 s.e. over 7 trials") for text in legends)
     if config.sweep:
         best = [text for text in legends if text.endswith("each at its best point")]
@@ -78,3 +81,35 @@ def test_every_figure_says_its_bands_are_one_standard_error(
         assert titles and all(
             "± 1 s.e. over 7 trials" in t for t in titles if "nu" not in t
         )
+
+
+def test_the_drawing_process_draws_what_this_process_draws(tmp_path):
+    _, named = _figures(tmp_path, ITERATED + SWEEP)  # panels and heat maps
+    process = plots.DrawingProcess()
+    process.submit(named)
+    assert process.pngs(len(named)) == [drawing.png(figure) for _, figure in named]
+
+
+@pytest.mark.parametrize(
+    "command",
+    [(sys.executable, "-c", "import sys; sys.exit(3)"), ("/no/such/python",)],
+    ids=["fails", "cannot-start"],
+)
+def test_a_failed_drawing_process_leaves_the_drawing_here(
+    tmp_path, monkeypatch, command
+):
+    monkeypatch.setattr(plots.DrawingProcess, "COMMAND", command)
+    _, named = _figures(tmp_path, ITERATED)
+    process = plots.DrawingProcess()
+    process.submit(named)
+    with pytest.warns(RuntimeWarning, match="the drawing process failed"):
+        paths = plots.write(named, tmp_path / "out", process)
+    drawn = [drawing.png(figure) for _, figure in named]
+    assert [path.read_bytes() for path in paths] == drawn
+
+
+def test_a_drawing_process_given_no_figures_is_ended(tmp_path):
+    process = plots.DrawingProcess()
+    with pytest.warns(RuntimeWarning, match="it was given no figures"):
+        assert process.pngs(1) is None
+    process.close()  # again: harmless

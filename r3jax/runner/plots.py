@@ -167,7 +167,7 @@ class DrawingProcess:
     loads and runs its programs; given the figures (:meth:`submit`), it draws
     them while this process writes the arrays and the curves. Should it fail
     to start, fail or hang, :meth:`pngs` says so (``None``, with a warning)
-    and :func:`plot` draws here: a run never loses a figure to it. The
+    and :func:`write` draws here: a run never loses a figure to it. The
     process reads its figures from a pipe, so it ends, with nothing drawn,
     when this one does.
     """
@@ -181,7 +181,7 @@ class DrawingProcess:
     def __init__(self):
         self._result = None  # (stdout, stderr) once the process has ended
         self._thread = None
-        self._failure = "no output"
+        self._failure: str | None = None  # why there are no PNGs
         try:
             self._process = subprocess.Popen(
                 self.COMMAND,
@@ -196,7 +196,11 @@ class DrawingProcess:
         """Hand the process the figures of :func:`figures`; returns at once."""
         if self._process is None:
             return
-        payload = json.dumps([figure for _, figure in named]).encode()
+        try:
+            payload = json.dumps([figure for _, figure in named]).encode()
+        except (TypeError, ValueError) as error:  # e.g. a NumPy value in a style
+            self._failure = f"the figures are not JSON ({error})"
+            return
         self._thread = threading.Thread(
             target=self._communicate, args=(payload,), daemon=True
         )
@@ -225,7 +229,7 @@ class DrawingProcess:
                     f"exit status {self._process.returncode}, {len(pngs)} of "
                     f"{count} PNGs" + (f": {last[0]}" if last else "")
                 )
-        elif self._process is not None:
+        elif self._failure is None:
             self._failure = "it was given no figures"
         warnings.warn(
             f"r3jax: the drawing process failed ({self._failure}); drawing here",

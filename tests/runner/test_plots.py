@@ -113,3 +113,13 @@ def test_a_drawing_process_given_no_figures_is_ended(tmp_path):
     with pytest.warns(RuntimeWarning, match="it was given no figures"):
         assert process.pngs(1) is None
     process.close()  # again: harmless
+
+
+def test_figures_that_are_not_json_are_drawn_here(tmp_path):
+    _, named = _figures(tmp_path, ITERATED)
+    named[0][1]["axes"][0]["curves"][0]["style"]["alpha"] = np.float32(0.5)
+    process = plots.DrawingProcess()
+    process.submit(named)
+    with pytest.warns(RuntimeWarning, match="the figures are not JSON"):
+        paths = plots.write(named, tmp_path / "out", process)
+    assert paths[0].read_bytes().startswith(b"\x89PNG")

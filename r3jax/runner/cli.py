@@ -144,13 +144,13 @@ def enable_compilation_cache(cache_dir: str | None) -> str | None:
     return str(path)
 
 
-def run(args, draw_apart: bool = False) -> int:
+def run(args, drawing_process: bool = False) -> int:
     # The run directory's lock is held until the run ends, however it ends.
     with contextlib.ExitStack() as resources:
-        return _run(args, resources, draw_apart)
+        return _run(args, resources, drawing_process)
 
 
-def _run(args, resources: contextlib.ExitStack, draw_apart: bool) -> int:
+def _run(args, resources: contextlib.ExitStack, drawing_process: bool) -> int:
     start = time.perf_counter()
     # Before anything starts JAX's backend: the XLA flags, the distributed
     # runtime and the number of CPU devices are all read then.
@@ -169,7 +169,7 @@ def _run(args, resources: contextlib.ExitStack, draw_apart: bool) -> int:
     parallel.request_devices(config.devices, num_processes, config.trials)
     writer = parallel.is_writer()
     # Started first, so that it imports matplotlib while the cells compile.
-    drawer = plots.DrawingProcess() if writer and draw_apart else None
+    drawer = plots.DrawingProcess() if writer and drawing_process else None
     if drawer is not None:
         resources.callback(drawer.close)
 
@@ -324,16 +324,16 @@ def for_each_cell(run_one, pending: list[int], workers: int) -> None:
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def main(argv: list[str] | None = None, draw_apart: bool = False) -> int:
+def main(argv: list[str] | None = None, drawing_process: bool = False) -> int:
     """Run the command line ``argv``; returns the exit status.
 
-    ``draw_apart``: draw the PNGs in a process of their own
+    ``drawing_process``: draw the PNGs in a process of their own
     (:class:`r3jax.runner.plots.DrawingProcess`), as the command does; by
     default they are drawn here, with this process's matplotlib settings.
     """
     args = _parser().parse_args(argv)
     try:
-        return run(args, draw_apart)
+        return run(args, drawing_process)
     except (ConfigError, RunDirectoryError) as error:
         print(f"r3jax: error: {error}", file=sys.stderr)
         return 2
@@ -347,9 +347,9 @@ def main(argv: list[str] | None = None, draw_apart: bool = False) -> int:
 
 
 def command(argv: list[str] | None = None) -> int:
-    """The ``r3jax`` command and ``python -m r3jax``: :func:`main`, drawing
-    apart, with the cyclic garbage collector kept off what lives until the
-    process ends.
+    """The ``r3jax`` command and ``python -m r3jax``: :func:`main` with a
+    drawing process, and the cyclic garbage collector kept off what lives
+    until the process ends. It must be the last thing its process does.
 
     The collector's full passes walk every tracked object, and JAX's modules
     hold millions. ``gc.freeze()`` moves every object alive now out of its
@@ -358,12 +358,13 @@ def command(argv: list[str] | None = None) -> int:
     walk only what the run made; then, once :func:`main` has returned, with
     every result written and closed and the run directory's lock released,
     everything, so that Python's shutdown skips its final full pass (about
-    half a second of a 6-second warm run; benchmarks/README.md). Only the
-    command does this: :func:`main` called from a user's code (or a test)
-    leaves the collector alone.
+    half a second of a 6-second warm run; benchmarks/README.md). Frozen
+    objects are never collected, garbage among them included, so a process
+    that goes on after this would keep them: Python code calls :func:`main`,
+    which leaves the collector alone.
     """
     gc.freeze()
-    status = main(argv, draw_apart=True)
+    status = main(argv, drawing_process=True)
     gc.freeze()
     return status
 

@@ -149,7 +149,7 @@ def write(named: list[tuple[str, dict]], out_dir: Path, process=None) -> list[Pa
     (:meth:`DrawingProcess.submit`), whose PNGs are used if it drew them all;
     otherwise they are drawn here.
     """
-    pngs = process.pngs(len(named)) if process is not None else None
+    pngs = process.pngs(named) if process is not None else None
     if pngs is None:
         pngs = [drawing.png(figure) for _, figure in named]
     paths = []
@@ -166,7 +166,8 @@ class DrawingProcess:
     Started as the run begins, it imports matplotlib while the run traces,
     loads and runs its programs; given the figures (:meth:`submit`), it draws
     them while this process writes the arrays and the curves. Should it fail
-    to start, fail or hang, :meth:`pngs` says so (``None``, with a warning)
+    to start, fail or hang (no PNGs :attr:`TIMEOUT` seconds after
+    :meth:`submit`), :meth:`pngs` says so (``None``, with a warning)
     and :func:`write` draws here: a run never loses a figure to it. The
     process reads its figures from a pipe, so it ends, with nothing drawn,
     when this one does.
@@ -182,6 +183,7 @@ class DrawingProcess:
         self._result = None  # (stdout, stderr) once the process has ended
         self._thread = None
         self._failure: str | None = None  # why there are no PNGs
+        self._submitted = None  # the figures handed to the process
         try:
             self._process = subprocess.Popen(
                 self.COMMAND,
@@ -189,15 +191,16 @@ class DrawingProcess:
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
             )
-        except (OSError, ValueError) as error:
+        except Exception as error:  # noqa: BLE001  (e.g. sys.executable None)
             self._process, self._failure = None, f"cannot start it ({error})"
 
     def submit(self, named: list[tuple[str, dict]]) -> None:
         """Hand the process the figures of :func:`figures`; returns at once."""
         if self._process is None:
             return
+        self._submitted = [figure for _, figure in named]
         try:
-            payload = json.dumps([figure for _, figure in named]).encode()
+            payload = json.dumps(self._submitted).encode()
         except (TypeError, ValueError) as error:  # e.g. a NumPy value in a style
             self._failure = f"the figures are not JSON ({error})"
             return
@@ -211,28 +214,37 @@ class DrawingProcess:
             self._result = self._process.communicate(payload, timeout=self.TIMEOUT)
         except subprocess.TimeoutExpired:
             self._failure = f"no PNGs after {self.TIMEOUT:.0f} s"
-        except OSError as error:
-            self._failure = str(error)
+        except Exception as error:  # noqa: BLE001  (reported by pngs)
+            self._failure = f"{type(error).__name__}: {error}"
 
-    def pngs(self, count: int) -> list[bytes] | None:
-        """The ``count`` PNGs of the submitted figures, or ``None`` (with a
-        warning saying why) if the process did not draw them all."""
-        if self._process is not None and self._thread is not None:
+    def pngs(self, named: list[tuple[str, dict]]) -> list[bytes] | None:
+        """The PNGs of ``named``, the figures submitted, or ``None`` (with a
+        warning saying why) if the process did not draw them all. What the
+        process wrote on stderr (matplotlib's warnings) is passed on."""
+        figures = [figure for _, figure in named]
+        if self._thread is not None and figures != self._submitted:
+            self._failure = "it was given other figures"
+        elif self._thread is not None:
             self._thread.join()
             if self._result is not None:
                 out, err = self._result
                 pngs = _split_pngs(out)
-                if self._process.returncode == 0 and len(pngs) == count:
+                text = err.decode(errors="replace")
+                drawn = pngs is not None and len(pngs) == len(named)
+                if self._process.returncode == 0 and drawn:
+                    sys.stderr.write(text)
                     return pngs
-                last = err.decode(errors="replace").strip().splitlines()[-1:]
+                last = text.strip().splitlines()[-1:]
                 self._failure = (
-                    f"exit status {self._process.returncode}, {len(pngs)} of "
-                    f"{count} PNGs" + (f": {last[0]}" if last else "")
+                    f"exit status {self._process.returncode}, "
+                    f"{len(pngs) if pngs is not None else 'unreadable'} of "
+                    f"{len(named)} PNGs" + (f": {last[0]}" if last else "")
                 )
         elif self._failure is None:
             self._failure = "it was given no figures"
         warnings.warn(
-            f"r3jax: the drawing process failed ({self._failure}); drawing here",
+            f"r3jax: the drawing process failed ({self._failure or 'no PNGs'}); "
+            "drawing here",
             RuntimeWarning,
             stacklevel=2,
         )
@@ -246,13 +258,14 @@ class DrawingProcess:
             self._process.wait()
 
 
-def _split_pngs(out: bytes) -> list[bytes]:
-    """The PNGs of the drawing process's output: each after its 8-byte length."""
+def _split_pngs(out: bytes) -> list[bytes] | None:
+    """The PNGs of the drawing process's output, each after its 8-byte
+    length; ``None`` unless the output is exactly such a sequence."""
     pngs, at = [], 0
     while at + 8 <= len(out):
         size = int.from_bytes(out[at : at + 8], "big")
         if at + 8 + size > len(out):
-            break
+            return None
         pngs.append(out[at + 8 : at + 8 + size])
         at += 8 + size
-    return pngs
+    return pngs if at == len(out) else None

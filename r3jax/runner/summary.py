@@ -160,7 +160,8 @@ def _csv_lines(rows: list, prefix: tuple = ()) -> str:
     number or a boolean is written as ``repr()`` gives it, as ``csv`` does, and
     a column of strings as it is once no string in it needs quoting. Rows with
     anything else (``None``, a string that needs quotes, a column whose type
-    changes between rows, rows of different lengths) go through ``csv.writer``.
+    changes between rows, rows of different lengths, a single field) go
+    through ``csv.writer``.
     """
     head = io.StringIO()
     writer = csv.writer(head, lineterminator="\n")
@@ -169,6 +170,8 @@ def _csv_lines(rows: list, prefix: tuple = ()) -> str:
     plain = all(t in (int, float, bool, str) for t in types) and {
         tuple(map(type, row)) for row in rows
     } == {types}
+    # csv quotes a row's only field when it is empty: two fields at least.
+    plain = plain and len(prefix) + len(types) >= 2
     if plain:
         text_columns = [j for j, t in enumerate(types) if t is str]
         distinct = {row[j] for j in text_columns for row in rows}
@@ -176,12 +179,15 @@ def _csv_lines(rows: list, prefix: tuple = ()) -> str:
     if not plain:
         writer.writerows(prefix + tuple(row) for row in rows)
         return head.getvalue()
+    lead = []
     if prefix:
-        writer.writerow(prefix)
-    # The prefix, quoted as csv quotes it, is the same on every row.
-    lead = head.getvalue().removesuffix("\n").replace("%", "%%")
+        # The prefix, quoted as csv quotes it, is the same on every row;
+        # written beside a field, as in the rows, so that a lone empty one is
+        # not quoted.
+        writer.writerow((*prefix, ""))
+        lead = [head.getvalue().removesuffix(",\n").replace("%", "%%")]
     fields = ["%s" if t is str else "%r" for t in types]  # repr: as csv does
-    line = ",".join(([lead] if prefix else []) + fields) + "\n"
+    line = ",".join(lead + fields) + "\n"
     return "".join([line % tuple(row) for row in rows])
 
 

@@ -87,7 +87,7 @@ def test_the_drawing_process_draws_what_this_process_draws(tmp_path):
     _, named = _figures(tmp_path, ITERATED + SWEEP)  # panels and heat maps
     process = plots.DrawingProcess()
     process.submit(named)
-    assert process.pngs(len(named)) == [drawing.png(figure) for _, figure in named]
+    assert process.pngs(named) == [drawing.png(figure) for _, figure in named]
 
 
 @pytest.mark.parametrize(
@@ -109,10 +109,23 @@ def test_a_failed_drawing_process_leaves_the_drawing_here(
 
 
 def test_a_drawing_process_given_no_figures_is_ended(tmp_path):
+    _, named = _figures(tmp_path, ITERATED)
     process = plots.DrawingProcess()
     with pytest.warns(RuntimeWarning, match="it was given no figures"):
-        assert process.pngs(1) is None
+        assert process.pngs(named) is None
+    assert process._process.poll() is not None  # ended, and reaped
     process.close()  # again: harmless
+
+
+def test_a_drawing_process_draws_only_the_figures_it_was_given(tmp_path):
+    _, named = _figures(tmp_path, ITERATED + SWEEP)
+    process = plots.DrawingProcess()
+    process.submit(named[:1])
+    with pytest.warns(RuntimeWarning, match="it was given other figures"):
+        paths = plots.write(named, tmp_path / "out", process)
+    assert [path.read_bytes() for path in paths] == [
+        drawing.png(figure) for _, figure in named
+    ]
 
 
 def test_figures_that_are_not_json_are_drawn_here(tmp_path):

@@ -29,10 +29,13 @@ ROWS = [
     [(None, 1.0)],  # csv writes None as an empty field
     [("x", 1), ("y", 2.5)],  # a column whose type changes
     [("", 1.0), ("%s %d", 2)],
+    [("", 1.0), ("%s %d", 2.0)],  # empty and % strings on the fast path
+    [("",)],  # csv quotes a lone empty field
+    [("x",)],
     [(1, 2), (3,)],  # rows of different lengths
     [],
 ]
-PREFIXES = [(), (0, 5), (1, "p%q", "a,b", 20), (2, "0.1 0.2", 5)]
+PREFIXES = [(), (0, 5), (1, "p%q", "a,b", 20), (2, "0.1 0.2", 5), ("",), (None,)]
 
 
 @pytest.mark.parametrize("rows", ROWS)

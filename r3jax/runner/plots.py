@@ -137,11 +137,6 @@ def _panel(panel: Panel, title: str) -> dict:
     return drawing.panel(title, panel.xlabel, panel.ylabel, panel.band, curves)
 
 
-def plot(config, summary: dict, out_dir: Path) -> list[Path]:
-    """Draw the run's PNGs into ``out_dir``, here; returns their paths."""
-    return write(figures(config, summary), out_dir)
-
-
 def write(named: list[tuple[str, dict]], out_dir: Path, process=None) -> list[Path]:
     """Write the PNGs of :func:`figures` into ``out_dir``; returns their paths.
 

@@ -3,7 +3,7 @@
 ``python benchmarks/profile_cells.py [--set KEY=VALUE ...] [--rounds R]``
 takes each cell's program from the runner itself (the function and
 arguments ``r3jax.runner.kinds.iterated.run_cell`` hands to
-``r3jax.runner.programs.lower``, on the devices ``r3jax run`` would use) and
+``r3jax.runner.programs.compiled``, on the devices ``r3jax run`` would use) and
 measures, with no compilation cache:
 
 * **stages**: ``jax.jit(f).trace(*args)`` (Python tracing), ``.lower()``
@@ -71,19 +71,19 @@ class _Captured(Exception):
 
 def runner_program(config, task, points, m, mesh):
     """``(function, args, out_shardings)`` of cell ``m``, as the runner lowers
-    it: ``run_cell`` is called with ``programs.lower`` intercepted."""
+    it: ``run_cell`` is called with ``programs.compiled`` intercepted."""
 
     def intercept(function, args, identity, out_shardings=None):
         raise _Captured(function, args, out_shardings)
 
-    original = programs.lower
-    programs.lower = intercept
+    original = programs.compiled
+    programs.compiled = intercept
     try:
         experiments.run_cell(config, task, points, m, lambda message: None, mesh)
     except _Captured as captured:
         return captured.function, captured.args, captured.out_shardings
     finally:
-        programs.lower = original
+        programs.compiled = original
     raise RuntimeError(f"M{m}: run_cell lowered no program")
 
 

@@ -189,7 +189,7 @@ def timed_call(
     compiled, compile_seconds = timed(
         label,
         "compile",
-        lambda: programs.lower(function, args, identity, out_shardings).compile(),
+        lambda: programs.compiled(function, args, identity, out_shardings),
     )
     report(f"{label}: compiled in {compile_seconds:.1f} s; running")
     out, run_seconds = timed(

@@ -1,24 +1,39 @@
-"""A cache of traced programs, so that a warm run skips Python tracing.
+"""A cache of cells' programs, so that a warm run skips tracing and compiling.
 
 JAX's persistent compilation cache skips XLA's compile on a warm run, but not
-the Python tracing and lowering in front of it, which is then a large part of
-the run's time (benchmarks/README.md has the numbers). This cache stores each
-cell's lowered program with ``jax.export`` and, on the next run, compiles the
-stored program directly.
+the Python tracing and lowering in front of it, nor the hash of the lowered
+module by which it finds the executable; on a warm run they are a large part
+of the run's time (benchmarks/README.md has the numbers). This cache keeps
+two things per cell program, and :func:`compiled` tries them in this order:
 
-The key is a hash of everything that determines a program: r3jax's own source
-files and models, the versions of JAX, jaxlib, MuJoCo, MJX and NumPy, the
+1. the compiled executable (``jax.experimental.serialize_executable``), this
+   machine's code: loading it skips everything in front of running;
+2. the lowered program (``jax.export``), portable: it skips the tracing, and
+   XLA then compiles it, or finds it in the persistent compilation cache.
+
+The traced program's key is a hash of everything that determines it: r3jax's
+own source files and models, the versions of JAX, jaxlib, MuJoCo, MJX and
+NumPy, JAX's configuration (the x64 mode, the PRNG implementation, ...), the
 resolved config (the seed aside: it only changes the program's inputs), the
-cell, the program's role, the device count, the x64 mode, and the shapes,
-dtypes and shardings of the arguments. Any failure to export, store or load
-falls back to tracing, with no change in results: the stored module is the
-same StableHLO that tracing produces.
+cell, the program's role, the device count, and the shapes, dtypes and
+shardings of the arguments. The executable's key adds what XLA's compile
+depends on besides (:func:`_machine`): the backend and its version, the
+processor and its instruction-set extensions, and ``XLA_FLAGS``.
+
+Any failure to store or load falls back to the next tier, with a warning and
+no change in results: the stored module is the same StableHLO that tracing
+produces, and the stored executable the same code that compiling it produces.
+The store is trusted as JAX's own cache is: it holds machine code, and the
+executables' pytree structures are pickled.
 """
 
 import hashlib
 import importlib
 import json
 import os
+import pickle
+import platform
+import threading
 import warnings
 from collections.abc import Callable
 from functools import cache
@@ -27,6 +42,7 @@ from pathlib import Path
 from typing import Any
 
 import jax
+from jax.experimental import serialize_executable
 
 from r3jax.runner.store import atomic_write
 
@@ -108,18 +124,160 @@ def _versions() -> dict[str, str]:
     return out
 
 
+def _jax_configuration() -> dict[str, Any]:
+    """JAX's settings, which may change what a trace produces, less those of
+    the caches themselves (``r3jax run --cache-dir`` sets them)."""
+    ignored = ("jax_compilation_cache", "jax_persistent_cache")
+    return {
+        name: value
+        for name, value in jax.config.values.items()
+        if not name.startswith(ignored)
+    }
+
+
+@cache
+def _machine() -> dict[str, Any]:
+    """What a compiled executable depends on besides its program: the
+    backend, the processor (its model and instruction-set extensions, from
+    ``/proc/cpuinfo`` where there is one) and XLA's flags."""
+    backend = jax.devices()[0].client
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        lines = []
+    described = ("model name", "flags", "Features", "CPU implementer", "CPU part")
+    processor = sorted({line for line in lines if line.startswith(described)})
+    return {
+        "backend": [backend.platform, backend.platform_version],
+        "architecture": platform.machine(),
+        "processor": processor or platform.processor(),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+    }
+
+
 def _key(identity: dict, args, out_shardings) -> str:
     payload = {
         "identity": identity,
         "source": _source_digest(),
         "versions": _versions(),
-        "x64": bool(jax.config.jax_enable_x64),
+        "jax_config": _jax_configuration(),
         "devices": [jax.device_count(), jax.default_backend()],
         "args": _describe(args),
         "out_shardings": repr(out_shardings),
     }
     text = json.dumps(payload, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _storable(args) -> bool:
+    """Whether programs of these arguments may be stored at all.
+
+    Typed PRNG keys among sharded arguments (a chunked run's state) do not
+    survive jax 0.10's export (a sharding of the wrong rank); such programs
+    are long-running anyway, so tracing and compiling them costs little.
+    Several processes would each store the same program side by side.
+    """
+    has_keys = any(
+        jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
+        for leaf in jax.tree.leaves(args)
+    )
+    return _directory is not None and jax.process_count() == 1 and not has_keys
+
+
+def _warn(error: Exception, instead: str) -> None:
+    warnings.warn(
+        f"r3jax program cache unavailable ({type(error).__name__}: {error}); "
+        f"{instead} instead",
+        RuntimeWarning,
+        stacklevel=3,
+    )
+
+
+def compiled(
+    function: Callable,
+    args: tuple,
+    identity: dict,
+    out_shardings: Any = None,
+) -> jax.stages.Compiled:
+    """``jax.jit(function).lower(*args).compile()``, loaded from the store
+    when it holds this machine's executable.
+
+    Loading skips the lowering, and the hash of the lowered module by which
+    JAX's persistent cache finds its copy (benchmarks/README.md has what that
+    saves). A miss compiles what :func:`lower` returns and stores the
+    executable, if XLA compiled it just now (:func:`_compile_fresh`). A
+    program with host callbacks (Python code the executable calls back) is
+    not stored.
+    """
+    if not _storable(args):
+        return lower(function, args, identity, out_shardings).compile()
+    key = _key({"identity": identity, "machine": _machine()}, args, out_shardings)
+    path = _directory / f"{key}.executable"
+    if path.exists():
+        try:
+            return _load_executable(path)
+        except Exception as error:  # noqa: BLE001  (any failure: compile it)
+            _warn(error, "compiling")
+            path.unlink(missing_ok=True)  # so that it warns once, not every run
+    executable, fresh = _compile_fresh(lower(function, args, identity, out_shardings))
+    if fresh:
+        try:
+            _store_executable(path, executable)
+        except Exception as error:  # noqa: BLE001  (the run goes on unstored)
+            _warn(error, "not storing the executable")
+    return executable
+
+
+#: Per compiling thread (cells compile side by side): whether JAX wrote the
+#: executable it compiled to its persistent cache.
+_compiles = threading.local()
+_CACHE_WRITE = "/jax/compilation_cache/cache_misses"
+
+
+def _note_cache_write(event: str, **_) -> None:
+    if event == _CACHE_WRITE:
+        _compiles.written = True
+
+
+@cache
+def _listen_for_cache_writes() -> None:
+    jax.monitoring.register_event_listener(_note_cache_write)
+
+
+def _compile_fresh(lowered: jax.stages.Lowered) -> tuple[jax.stages.Compiled, bool]:
+    """``(lowered.compile(), whether XLA compiled it just now)``.
+
+    Only such an executable may be stored: one that JAX loaded from its
+    persistent cache serialises without its code on XLA:CPU (the stored copy
+    then fails at its first call, "Function ... not found"). The evidence is
+    JAX's own event for writing a fresh executable to that cache, so this
+    store works beside JAX's persistent cache (``r3jax run`` turns on both),
+    and a JAX that renames the event only makes it miss, never load a broken
+    executable.
+    """
+    _listen_for_cache_writes()
+    _compiles.written = False
+    executable = lowered.compile()
+    return executable, _compiles.written
+
+
+def _store_executable(path: Path, compiled: jax.stages.Compiled) -> None:
+    unloaded = getattr(compiled._executable, "_unloaded_executable", None)
+    if unloaded is None or unloaded.host_callbacks:
+        return
+    data, in_tree, out_tree = serialize_executable.serialize(compiled)
+    devices = [device.id for device in unloaded.device_list]
+    record = pickle.dumps((data, in_tree, out_tree, devices))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write(path, lambda f: f.write(record))
+
+
+def _load_executable(path: Path) -> jax.stages.Compiled:
+    data, in_tree, out_tree, device_ids = pickle.loads(path.read_bytes())
+    by_id = {device.id: device for device in jax.devices()}
+    return serialize_executable.deserialize_and_load(
+        data, in_tree, out_tree, execution_devices=[by_id[i] for i in device_ids]
+    )
 
 
 def lower(
@@ -130,14 +288,7 @@ def lower(
 ) -> jax.stages.Lowered:
     """``jax.jit(function).lower(*args)``, from the store when it holds it."""
     jitted = jax.jit(function, out_shardings=out_shardings)
-    # Typed PRNG keys among sharded arguments (a chunked run's state) do not
-    # survive jax 0.10's export (a sharding of the wrong rank); such programs
-    # are long-running anyway, so tracing them costs little.
-    has_keys = any(
-        jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
-        for leaf in jax.tree.leaves(args)
-    )
-    if _directory is None or jax.process_count() > 1 or has_keys:
+    if not _storable(args):
         return jitted.lower(*args)
     try:
         path = _directory / f"{_key(identity, args, out_shardings)}.jaxexport"
@@ -161,10 +312,5 @@ def lower(
         atomic_write(path, lambda f: f.write(data))
         return jax.jit(exported.call).lower(*args)
     except Exception as error:  # noqa: BLE001  (any failure: trace as usual)
-        warnings.warn(
-            f"r3jax program cache unavailable ({type(error).__name__}: {error}); "
-            "tracing instead",
-            RuntimeWarning,
-            stacklevel=2,
-        )
+        _warn(error, "tracing")
         return jitted.lower(*args)

@@ -411,17 +411,23 @@ def test_chunked_run_matches_the_whole_run(fig6_run, run, tmp_path):
 
 
 def test_traced_programs_are_stored_and_reused(fig6_run, cache_dir, run, tmp_path):
-    """The program cache holds the cells' programs; a run that compiles from
-    it reproduces the traced run's arrays bitwise."""
-    stored = sorted((Path(cache_dir) / "r3jax-programs").glob("*.jaxexport"))
-    assert len(stored) >= 2  # the two cells of the tiny Fig. 6 sweep
+    """The program cache holds the cells' programs and executables; a run
+    that loads them reproduces the traced run's arrays bitwise."""
+    store = Path(cache_dir) / "r3jax-programs"
+    stored = {kind: sorted(store.glob(f"*.{kind}")) for kind in KINDS_STORED}
+    for kind in KINDS_STORED:
+        assert len(stored[kind]) >= 2, kind  # the two cells of the tiny sweep
     config, out = fig6_run
     status, _, _ = run(config, tmp_path / "from-store", "--quiet")
     assert status == 0
-    assert sorted((Path(cache_dir) / "r3jax-programs").glob("*.jaxexport")) == stored
+    assert {kind: sorted(store.glob(f"*.{kind}")) for kind in KINDS_STORED} == stored
     first, second = _arrays(out), _arrays(tmp_path / "from-store")
     for key in first:
         np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+
+
+#: What :mod:`r3jax.runner.programs` stores per program, by file suffix.
+KINDS_STORED = ("jaxexport", "executable")
 
 
 def test_the_command_applies_the_cpu_settings_itself(tmp_path):

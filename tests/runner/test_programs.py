@@ -1,0 +1,116 @@
+"""The program cache's executable tier (:func:`r3jax.runner.programs.compiled`).
+
+The scenario runs in processes of its own: JAX's persistent compilation cache
+is set up once per process, and what the store must get right is what a
+later process finds in it.
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+#: Set up both caches under ``root``, then, for each action named, compile
+#: the program through the store; print one JSON report per action.
+STEPS = """
+import json, sys, warnings
+from pathlib import Path
+import r3jax
+r3jax.configure_cpu()
+import jax, jax.numpy as jnp
+from r3jax.runner import programs
+
+root, actions = Path(sys.argv[1]), sys.argv[2:]
+jax.config.update("jax_compilation_cache_dir", str(root / "jax"))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+programs.enable(root / "programs")
+events = []
+jax.monitoring.register_event_listener(lambda event, **_: events.append(event))
+
+def program(x, y):
+    return jnp.sin(jnp.concatenate([x, y]) * 2.0).sum() + jnp.outer(x, y).sum()
+
+args = (jnp.arange(8.0), jnp.ones(8))
+expected = float(jax.jit(program)(*args))
+lowered = []
+original_lower, machine = programs.lower, programs._machine()
+def counting_lower(*a, **k):
+    lowered.append(1)
+    return original_lower(*a, **k)
+programs.lower = counting_lower
+for action in actions:
+    programs._machine = lambda: machine
+    if action == "other machine":
+        programs._machine = lambda: {**machine, "processor": ["another one"]}
+    if action == "corrupt":
+        for path in (root / "programs").glob("*.executable"):
+            path.write_bytes(b"not an executable")
+    lowered.clear(), events.clear()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        value = float(programs.compiled(program, args, {"test": "executables"})(*args))
+    print(json.dumps({
+        "right": value == expected,
+        "lowered": len(lowered),
+        "cache_hits": events.count("/jax/compilation_cache/cache_hits"),
+        "executables": len(list((root / "programs").glob("*.executable"))),
+        "warnings": [str(w.message) for w in caught],
+    }))
+"""
+
+
+@pytest.fixture(scope="module")
+def steps(tmp_path_factory) -> dict[str, dict]:
+    """``{action: report}``: a cold process, then a warm one that loads, acts
+    as another machine, and meets a corrupt executable."""
+    root = tmp_path_factory.mktemp("stores")
+    reports = {}
+    for actions in (["cold"], ["warm", "other machine", "corrupt", "after"]):
+        done = subprocess.run(
+            [sys.executable, "-c", STEPS, str(root), *actions],
+            capture_output=True,
+            text=True,
+            cwd=REPO,
+            timeout=120,
+        )
+        assert done.returncode == 0, done.stderr
+        lines = done.stdout.splitlines()[-len(actions) :]
+        reports.update(zip(actions, map(json.loads, lines), strict=True))
+    assert all(report["right"] for report in reports.values()), reports
+    return reports
+
+
+def test_a_fresh_compile_stores_its_executable(steps):
+    cold = steps["cold"]
+    assert cold["lowered"] == 1 and cold["cache_hits"] == 0
+    assert cold["executables"] == 1 and not cold["warnings"]
+
+
+def test_a_stored_executable_loads_and_runs_without_lowering(steps):
+    warm = steps["warm"]
+    assert warm["lowered"] == 0 and warm["cache_hits"] == 0 and not warm["warnings"]
+
+
+def test_another_machine_does_not_load_this_ones_executable(steps):
+    assert steps["other machine"]["lowered"] == 1
+
+
+def test_an_executable_from_the_persistent_cache_is_not_stored(steps):
+    """XLA:CPU serialises an executable that JAX loaded from its persistent
+    cache without its code; stored, it would fail at its first call."""
+    other = steps["other machine"]
+    assert other["cache_hits"] == 1 and other["executables"] == 1
+
+
+def test_a_corrupt_executable_is_compiled_again_warned_once_and_removed(steps):
+    corrupt, after = steps["corrupt"], steps["after"]
+    assert corrupt["lowered"] == 1 and corrupt["executables"] == 0
+    assert [
+        message for message in corrupt["warnings"] if "compiling instead" in message
+    ]
+    assert after["lowered"] == 1 and not after["warnings"]

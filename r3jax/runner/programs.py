@@ -16,9 +16,13 @@ own source files and models, the versions of JAX, jaxlib, MuJoCo, MJX and
 NumPy, JAX's configuration (the x64 mode, the PRNG implementation, ...), the
 resolved config (the seed aside: it only changes the program's inputs), the
 cell, the program's role, the device count, and the shapes, dtypes and
-shardings of the arguments. The executable's key adds what XLA's compile
-depends on besides (:func:`_machine`): the backend and its version, the
-processor and its instruction-set extensions, and ``XLA_FLAGS``.
+shardings of the arguments. The executable is found through that key with
+what XLA's compile depends on besides (:func:`_machine`): the backend and
+its version, the processor and its instruction-set extensions, and
+``XLA_FLAGS``. It is stored under the key of its lowered module
+(:func:`_module_key`), so that a program whose key changed but whose module
+did not (an edit elsewhere in r3jax, a new release) finds it after one
+lowering.
 
 Any failure to store or load falls back to the next tier, with a warning and
 no change in results: the stored module is the same StableHLO that tracing
@@ -202,30 +206,62 @@ def compiled(
     """``jax.jit(function).lower(*args).compile()``, loaded from the store
     when it holds this machine's executable.
 
-    Loading skips the lowering, and the hash of the lowered module by which
+    Executables are stored by their module's key (:func:`_module_key`: the
+    lowered StableHLO and this machine), and found through a small file named
+    by the program's key, which needs no lowering. Loading through it skips
+    the tracing, the lowering, and the hash of the lowered module by which
     JAX's persistent cache finds its copy (benchmarks/README.md has what that
-    saves). A miss compiles what :func:`lower` returns and stores the
-    executable, if XLA compiled it just now (:func:`_compile_fresh`). A
-    program with host callbacks (Python code the executable calls back) is
-    not stored.
+    saves). On a miss (a new program, or an edit to r3jax's sources that left
+    the module as it was) the program is lowered, and its executable loaded
+    by the module's key or compiled; a fresh compile is stored
+    (:func:`_compile_fresh`), except for a program with host callbacks
+    (Python code the executable calls back).
     """
     if not _storable(args):
         return lower(function, args, identity, out_shardings).compile()
-    key = _key({"identity": identity, "machine": _machine()}, args, out_shardings)
-    path = _directory / f"{key}.executable"
-    if path.exists():
+    machine = {"identity": identity, "machine": _machine()}
+    pointer = _directory / f"{_key(machine, args, out_shardings)}.executable-key"
+    if pointer.exists():
         try:
-            return _load_executable(path)
-        except Exception as error:  # noqa: BLE001  (any failure: compile it)
-            _warn(error, "compiling")
-            path.unlink(missing_ok=True)  # so that it warns once, not every run
-    executable, fresh = _compile_fresh(lower(function, args, identity, out_shardings))
-    if fresh:
-        try:
+            return _load_executable(_directory / pointer.read_text())
+        except Exception as error:  # noqa: BLE001  (any failure: lower it)
+            _warn(error, "lowering")
+            pointer.unlink(missing_ok=True)  # so that it warns once
+    lowered = lower(function, args, identity, out_shardings)
+    path = _directory / f"{_module_key(lowered)}.executable"
+    try:
+        executable = _load_executable(path) if path.exists() else None
+    except Exception as error:  # noqa: BLE001  (any failure: compile it)
+        _warn(error, "compiling")
+        path.unlink(missing_ok=True)
+        executable = None
+    if executable is None:
+        executable, fresh = _compile_fresh(lowered)
+        if not fresh:
+            return executable
+    try:
+        if not path.exists():
             _store_executable(path, executable)
-        except Exception as error:  # noqa: BLE001  (the run goes on unstored)
-            _warn(error, "not storing the executable")
+        if path.exists():
+            atomic_write(pointer, lambda f: f.write(path.name.encode()))
+    except Exception as error:  # noqa: BLE001  (the run goes on unstored)
+        _warn(error, "not storing the executable")
     return executable
+
+
+def _module_key(lowered: jax.stages.Lowered) -> str:
+    """What names a compiled executable: the lowered module (without its
+    source locations, as JAX's own cache key), its argument and result
+    structures, and what else XLA's compile depends on (:func:`_machine`)."""
+    payload = {
+        "module": hashlib.sha256(lowered.as_text().encode()).hexdigest(),
+        "trees": [str(lowered.in_tree), str(lowered.out_tree)],
+        "machine": _machine(),
+        "versions": _versions(),
+        "jax_config": _jax_configuration(),
+    }
+    text = json.dumps(payload, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 #: Per compiling thread (cells compile side by side): whether JAX wrote the
@@ -262,6 +298,8 @@ def _compile_fresh(lowered: jax.stages.Lowered) -> tuple[jax.stages.Compiled, bo
 
 
 def _store_executable(path: Path, compiled: jax.stages.Compiled) -> None:
+    """Write ``compiled`` to ``path``, unless it cannot be stored (then
+    nothing is written)."""
     unloaded = getattr(compiled._executable, "_unloaded_executable", None)
     if unloaded is None or unloaded.host_callbacks:
         return

@@ -39,12 +39,15 @@ args = (jnp.arange(8.0), jnp.ones(8))
 expected = float(jax.jit(program)(*args))
 lowered = []
 original_lower, machine = programs.lower, programs._machine()
+source = programs._source_digest()
 def counting_lower(*a, **k):
     lowered.append(1)
     return original_lower(*a, **k)
 programs.lower = counting_lower
 for action in actions:
-    programs._machine = lambda: machine
+    programs._machine, programs._source_digest = lambda: machine, lambda: source
+    if action.startswith("edited"):  # r3jax's sources, not the program
+        programs._source_digest = lambda: "edited"
     if action == "other machine":
         programs._machine = lambda: {**machine, "processor": ["another one"]}
     if action == "corrupt":
@@ -59,6 +62,7 @@ for action in actions:
         "lowered": len(lowered),
         "cache_hits": events.count("/jax/compilation_cache/cache_hits"),
         "executables": len(list((root / "programs").glob("*.executable"))),
+    "pointers": len(list((root / "programs").glob("*.executable-key"))),
         "warnings": [str(w.message) for w in caught],
     }))
 """
@@ -66,11 +70,13 @@ for action in actions:
 
 @pytest.fixture(scope="module")
 def steps(tmp_path_factory) -> dict[str, dict]:
-    """``{action: report}``: a cold process, then a warm one that loads, acts
-    as another machine, and meets a corrupt executable."""
+    """``{action: report}``: a cold process, then a warm one that loads, has
+    r3jax's sources edited, acts as another machine, and meets a corrupt
+    executable."""
     root = tmp_path_factory.mktemp("stores")
     reports = {}
-    for actions in (["cold"], ["warm", "other machine", "corrupt", "after"]):
+    second = ["warm", "edited", "edited, again", "other machine", "corrupt", "after"]
+    for actions in (["cold"], second):
         done = subprocess.run(
             [sys.executable, "-c", STEPS, str(root), *actions],
             capture_output=True,
@@ -88,12 +94,20 @@ def steps(tmp_path_factory) -> dict[str, dict]:
 def test_a_fresh_compile_stores_its_executable(steps):
     cold = steps["cold"]
     assert cold["lowered"] == 1 and cold["cache_hits"] == 0
-    assert cold["executables"] == 1 and not cold["warnings"]
+    assert cold["executables"] == 1 and cold["pointers"] == 1
+    assert not cold["warnings"]
 
 
 def test_a_stored_executable_loads_and_runs_without_lowering(steps):
     warm = steps["warm"]
     assert warm["lowered"] == 0 and warm["cache_hits"] == 0 and not warm["warnings"]
+
+
+def test_an_edit_that_leaves_the_module_finds_its_executable_after_lowering(steps):
+    edited, again = steps["edited"], steps["edited, again"]
+    assert edited["lowered"] == 1 and edited["cache_hits"] == 0  # no compile
+    assert edited["executables"] == 1 and edited["pointers"] == 2
+    assert again["lowered"] == 0 and not edited["warnings"] + again["warnings"]
 
 
 def test_another_machine_does_not_load_this_ones_executable(steps):
@@ -110,7 +124,6 @@ def test_an_executable_from_the_persistent_cache_is_not_stored(steps):
 def test_a_corrupt_executable_is_compiled_again_warned_once_and_removed(steps):
     corrupt, after = steps["corrupt"], steps["after"]
     assert corrupt["lowered"] == 1 and corrupt["executables"] == 0
-    assert [
-        message for message in corrupt["warnings"] if "compiling instead" in message
-    ]
+    assert corrupt["pointers"] == 1  # the edited sources' pointer, not used
+    assert any("compiling instead" in message for message in corrupt["warnings"])
     assert after["lowered"] == 1 and not after["warnings"]

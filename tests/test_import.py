@@ -179,3 +179,15 @@ def test_configure_cpu_quiets_the_cache_load_error(tmp_path):
     if "prefer-no-gather" not in stderr("plain"):
         pytest.skip("XLA logs no error on a cache load on this machine")
     assert "prefer-no-gather" not in stderr("configure")
+
+
+def test_the_runner_does_not_import_optax_until_a_gradient_family_is_built():
+    """A run of R^3's family alone does not pay for importing optax
+    (:mod:`r3jax.runner.learners` imports PG and PGPE where it builds them;
+    tests/runner/test_learners.py runs those)."""
+    code = """
+    import json, sys
+    from r3jax.runner import cli, experiments, kinds, learners, plots
+    print(json.dumps("optax" in sys.modules))
+    """
+    assert _python(code, _env()) is False

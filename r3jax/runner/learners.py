@@ -23,7 +23,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from r3jax.core import features
-from r3jax.learn import pg, pgpe, r3, r3_basis
+from r3jax.learn import r3, r3_basis
 from r3jax.learn.loop import Improver, ScenarioLoop, make_scenario_loop
 from r3jax.runner.config import (
     IteratedConfig,
@@ -31,6 +31,9 @@ from r3jax.runner.config import (
     optimizer_settings,
     scenario_nu,
 )
+
+# r3jax.learn.pg and .pgpe are imported where their families are built: they
+# load optax, a tenth of a second that a run of R^3's family need not pay.
 
 
 class Family(NamedTuple):
@@ -98,8 +101,11 @@ def _basis_hyperparams(config, task, task_params, name) -> r3.Hyperparams:
     )
 
 
-def _gradient_hyperparams(config, task, task_params, name) -> pg.PGHyperparams:
-    """PG and PGPE without reuse learn from ``D^L`` alone."""
+def _gradient_hyperparams(config, task, task_params, name):
+    """PG and PGPE without reuse learn from ``D^L`` alone
+    (:class:`r3jax.learn.pg.PGHyperparams`)."""
+    from r3jax.learn import pg
+
     _, learning_rate = optimizer_settings(config)
     return pg.pg_hyperparams(
         task,
@@ -114,10 +120,14 @@ def _optimizer(config: IteratedConfig):
 
 
 def _pg_improver(config, static: r3.R3Config) -> Improver:
+    from r3jax.learn import pg
+
     return pg.pg_improver(static, _optimizer(config))
 
 
 def _pgpe_improver(config, static: r3.R3Config) -> Improver:
+    from r3jax.learn import pgpe
+
     return pgpe.pgpe_improver(static, _optimizer(config))
 
 

@@ -181,7 +181,7 @@ def test_configure_cpu_quiets_the_cache_load_error(tmp_path):
     assert "prefer-no-gather" not in stderr("configure")
 
 
-def test_the_runner_does_not_import_optax_until_a_gradient_family_is_built():
+def test_the_runner_modules_do_not_import_optax():
     """A run of R^3's family alone does not pay for importing optax
     (:mod:`r3jax.runner.learners` imports PG and PGPE where it builds them;
     tests/runner/test_learners.py runs those)."""

@@ -26,7 +26,8 @@ lowering.
 
 Any failure to store or load falls back to the next tier, with a warning and
 no change in results: the stored module is the same StableHLO that tracing
-produces, and the stored executable the same code that compiling it produces.
+produces, and the stored executable the same code that compiling it produces,
+checked against the arguments' structure, shapes and dtypes as it is loaded.
 The store is trusted as JAX's own cache is: it holds machine code, and the
 executables' pytree structures are pickled.
 """
@@ -37,6 +38,7 @@ import json
 import os
 import pickle
 import platform
+import re
 import threading
 import warnings
 from collections.abc import Callable
@@ -179,7 +181,8 @@ def _storable(args) -> bool:
     Typed PRNG keys among sharded arguments (a chunked run's state) do not
     survive jax 0.10's export (a sharding of the wrong rank); such programs
     are long-running anyway, so tracing and compiling them costs little.
-    Several processes would each store the same program side by side.
+    With several processes (multi-host), each would write the same files
+    into what may be a shared directory, unsynchronised; they trace instead.
     """
     has_keys = any(
         jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key)
@@ -206,56 +209,106 @@ def compiled(
     """``jax.jit(function).lower(*args).compile()``, loaded from the store
     when it holds this machine's executable.
 
-    Executables are stored by their module's key (:func:`_module_key`: the
-    lowered StableHLO and this machine), and found through a small file named
-    by the program's key, which needs no lowering. Loading through it skips
-    the tracing, the lowering, and the hash of the lowered module by which
-    JAX's persistent cache finds its copy (benchmarks/README.md has what that
-    saves). On a miss (a new program, or an edit to r3jax's sources that left
-    the module as it was) the program is lowered, and its executable loaded
-    by the module's key or compiled; a fresh compile is stored
-    (:func:`_compile_fresh`), except for a program with host callbacks
-    (Python code the executable calls back).
+    Executables are stored under their module's key (:func:`_module_key`:
+    the lowered StableHLO and this machine), and found through a small file
+    named by the program's key (:func:`_key` with :func:`_machine`), which
+    needs no lowering. Loading through it skips the tracing, the lowering,
+    and the hash of the lowered module by which JAX's persistent cache finds
+    its copy (benchmarks/README.md has what that saves). On a miss (a new
+    program, or an edit to r3jax's sources that left the module as it was)
+    the program is lowered, and its executable loaded by the module's key or
+    compiled; a fresh compile is stored (:func:`_compile_fresh`).
+
+    The tier needs JAX's persistent cache on (``r3jax run`` turns on both):
+    it is how a fresh compile is told from one loaded from that cache.
     """
-    if not _storable(args):
+    if not (_storable(args) and _persistent_cache_on()):
         return lower(function, args, identity, out_shardings).compile()
-    machine = {"identity": identity, "machine": _machine()}
-    pointer = _directory / f"{_key(machine, args, out_shardings)}.executable-key"
-    if pointer.exists():
-        try:
-            return _load_executable(_directory / pointer.read_text())
-        except Exception as error:  # noqa: BLE001  (any failure: lower it)
-            _warn(error, "lowering")
-            pointer.unlink(missing_ok=True)  # so that it warns once
-    lowered = lower(function, args, identity, out_shardings)
-    path = _directory / f"{_module_key(lowered)}.executable"
     try:
-        executable = _load_executable(path) if path.exists() else None
+        this_machine = {"identity": identity, "machine": _machine()}
+        pointer = _directory / f"{_key(this_machine, args, out_shardings)}.pointer"
+        target = _pointed_to(pointer)
+    except Exception as error:  # noqa: BLE001  (any failure: lower it)
+        _warn(error, "lowering")
+        pointer = target = None
+    if target is not None:
+        executable = _try_load(target, args, "lowering")
+        if executable is not None:
+            return executable
+    lowered = lower(function, args, identity, out_shardings)
+    try:
+        path = _directory / f"{_module_key(lowered, identity)}.executable"
     except Exception as error:  # noqa: BLE001  (any failure: compile it)
         _warn(error, "compiling")
-        path.unlink(missing_ok=True)
-        executable = None
+        return lowered.compile()
+    executable = _try_load(path, args, "compiling")
     if executable is None:
         executable, fresh = _compile_fresh(lowered)
         if not fresh:
             return executable
-    try:
-        if not path.exists():
+        try:
             _store_executable(path, executable)
-        if path.exists():
+        except Exception as error:  # noqa: BLE001  (the run goes on unstored)
+            _warn(error, "not storing the executable")
+            return executable
+    if pointer is not None:
+        try:
             atomic_write(pointer, lambda f: f.write(path.name.encode()))
-    except Exception as error:  # noqa: BLE001  (the run goes on unstored)
-        _warn(error, "not storing the executable")
+        except Exception as error:  # noqa: BLE001  (the run goes on without it)
+            _warn(error, "not storing the pointer")
     return executable
 
 
-def _module_key(lowered: jax.stages.Lowered) -> str:
+def _persistent_cache_on() -> bool:
+    return bool(
+        jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir
+    )
+
+
+_EXECUTABLE_NAME = re.compile(r"[0-9a-f]{64}\.executable")
+
+
+def _pointed_to(pointer: Path) -> Path | None:
+    """The executable a pointer names (``None`` when there is no pointer);
+    a pointer that names anything but a stored executable is an error."""
+    if not pointer.exists():
+        return None
+    name = pointer.read_text()
+    if not _EXECUTABLE_NAME.fullmatch(name):
+        pointer.unlink(missing_ok=True)
+        raise ValueError(f"{pointer.name} names {name[:80]!r}")
+    return _directory / name
+
+
+def _try_load(path: Path, args: tuple, instead: str) -> jax.stages.Compiled | None:
+    """The executable stored at ``path`` for ``args``; ``None`` when there is
+    none, or when it cannot be loaded (then it warns once, saying what it
+    does ``instead``, and removes the file)."""
+    if not path.exists():
+        return None
+    try:
+        return _load_executable(path, args)
+    except Exception as error:  # noqa: BLE001  (any failure: do without it)
+        _warn(error, instead)
+        path.unlink(missing_ok=True)  # so that it warns once, not every run
+        return None
+
+
+def _module_key(lowered: jax.stages.Lowered, identity: dict) -> str:
     """What names a compiled executable: the lowered module (without its
-    source locations, as JAX's own cache key), its argument and result
-    structures, and what else XLA's compile depends on (:func:`_machine`)."""
+    source locations, as JAX's own cache key), which arguments it keeps, its
+    argument and result structures, the program's identity less r3jax's
+    sources (so that two programs that lower alike keep apart), and what
+    else XLA's compile depends on (:func:`_machine`)."""
+    # Which of the arguments the module keeps (jit drops the unused ones):
+    # two programs can lower to the same text and read different arguments.
+    compile_args = getattr(getattr(lowered, "_lowering", None), "compile_args", {})
+    kept = compile_args.get("kept_var_idx")
     payload = {
         "module": hashlib.sha256(lowered.as_text().encode()).hexdigest(),
+        "kept": sorted(kept) if kept is not None else _source_digest(),
         "trees": [str(lowered.in_tree), str(lowered.out_tree)],
+        "identity": identity,
         "machine": _machine(),
         "versions": _versions(),
         "jax_config": _jax_configuration(),
@@ -286,10 +339,15 @@ def _compile_fresh(lowered: jax.stages.Lowered) -> tuple[jax.stages.Compiled, bo
     Only such an executable may be stored: one that JAX loaded from its
     persistent cache serialises without its code on XLA:CPU (the stored copy
     then fails at its first call, "Function ... not found"). The evidence is
-    JAX's own event for writing a fresh executable to that cache, so this
-    store works beside JAX's persistent cache (``r3jax run`` turns on both),
-    and a JAX that renames the event only makes it miss, never load a broken
-    executable.
+    JAX's own event for writing a fresh executable to that cache, recorded
+    in the compiling thread; a JAX that renames it only makes this store
+    miss, never load a broken executable. JAX writes no program with host
+    callbacks to its cache, so none is stored here either.
+
+    So an executable that JAX's cache already held before it was stored
+    here (a cache that predates this store, a corrupt file removed, a
+    machine whose ``/proc/cpuinfo`` changed but not JAX's key) is found
+    through JAX's cache from then on, until that cache is cleared.
     """
     _listen_for_cache_writes()
     _compiles.written = False
@@ -297,25 +355,31 @@ def _compile_fresh(lowered: jax.stages.Lowered) -> tuple[jax.stages.Compiled, bo
     return executable, _compiles.written
 
 
-def _store_executable(path: Path, compiled: jax.stages.Compiled) -> None:
-    """Write ``compiled`` to ``path``, unless it cannot be stored (then
-    nothing is written)."""
-    unloaded = getattr(compiled._executable, "_unloaded_executable", None)
-    if unloaded is None or unloaded.host_callbacks:
-        return
-    data, in_tree, out_tree = serialize_executable.serialize(compiled)
+def _store_executable(path: Path, executable: jax.stages.Compiled) -> None:
+    """Write ``executable`` to ``path`` with what loading it needs: its
+    argument and result structures and its devices (raises if it cannot be
+    serialised)."""
+    data, in_tree, out_tree = serialize_executable.serialize(executable)
+    unloaded = executable._executable._unloaded_executable  # serialize read it
     devices = [device.id for device in unloaded.device_list]
     record = pickle.dumps((data, in_tree, out_tree, devices))
-    path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(path, lambda f: f.write(record))
 
 
-def _load_executable(path: Path) -> jax.stages.Compiled:
+def _load_executable(path: Path, args: tuple) -> jax.stages.Compiled:
+    """The executable stored at ``path``, checked against ``args``: a
+    mismatch raises here, where the caller falls back, rather than at the
+    call."""
     data, in_tree, out_tree, device_ids = pickle.loads(path.read_bytes())
     by_id = {device.id: device for device in jax.devices()}
-    return serialize_executable.deserialize_and_load(
+    executable = serialize_executable.deserialize_and_load(
         data, in_tree, out_tree, execution_devices=[by_id[i] for i in device_ids]
     )
+    expected = [(x.shape, x.dtype) for x in jax.tree.leaves(args)]
+    stored = [(x.shape, x.dtype) for x in jax.tree.leaves(executable.args_info)]
+    if executable.in_tree != jax.tree.structure((args, {})) or stored != expected:
+        raise ValueError("its arguments are not these")
+    return executable
 
 
 def lower(

@@ -410,6 +410,10 @@ def test_chunked_run_matches_the_whole_run(fig6_run, run, tmp_path):
         np.testing.assert_allclose(value, whole[key], rtol=1e-5, atol=1e-6, err_msg=key)
 
 
+#: What :mod:`r3jax.runner.programs` stores per program, by file suffix.
+KINDS_STORED = ("jaxexport", "executable")
+
+
 def test_traced_programs_are_stored_and_reused(fig6_run, cache_dir, run, tmp_path):
     """The program cache holds the cells' programs and executables; a run
     that loads them reproduces the traced run's arrays bitwise."""
@@ -424,10 +428,6 @@ def test_traced_programs_are_stored_and_reused(fig6_run, cache_dir, run, tmp_pat
     first, second = _arrays(out), _arrays(tmp_path / "from-store")
     for key in first:
         np.testing.assert_array_equal(first[key], second[key], err_msg=key)
-
-
-#: What :mod:`r3jax.runner.programs` stores per program, by file suffix.
-KINDS_STORED = ("jaxexport", "executable")
 
 
 def test_the_command_applies_the_cpu_settings_itself(tmp_path):

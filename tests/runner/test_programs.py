@@ -62,7 +62,7 @@ for action in actions:
         "lowered": len(lowered),
         "cache_hits": events.count("/jax/compilation_cache/cache_hits"),
         "executables": len(list((root / "programs").glob("*.executable"))),
-    "pointers": len(list((root / "programs").glob("*.executable-key"))),
+    "pointers": len(list((root / "programs").glob("*.pointer"))),
         "warnings": [str(w.message) for w in caught],
     }))
 """
@@ -121,9 +121,36 @@ def test_an_executable_from_the_persistent_cache_is_not_stored(steps):
     assert other["cache_hits"] == 1 and other["executables"] == 1
 
 
-def test_a_corrupt_executable_is_compiled_again_warned_once_and_removed(steps):
+def test_a_corrupt_executable_warns_once_and_is_removed(steps):
+    """It is then found through JAX's persistent cache, which holds its
+    module (and is not stored again: see the test above)."""
     corrupt, after = steps["corrupt"], steps["after"]
     assert corrupt["lowered"] == 1 and corrupt["executables"] == 0
-    assert corrupt["pointers"] == 1  # the edited sources' pointer, not used
-    assert any("compiling instead" in message for message in corrupt["warnings"])
+    assert corrupt["cache_hits"] == 1
+    assert len(corrupt["warnings"]) == 1, corrupt["warnings"]
+    assert "lowering instead" in corrupt["warnings"][0]
+    # Both pointers now name a file that is gone: a miss, and no warning.
+    assert after["pointers"] == 2
     assert after["lowered"] == 1 and not after["warnings"]
+
+
+def test_a_stored_executable_for_other_arguments_is_refused_at_load(tmp_path):
+    """A mismatch raises where :func:`programs.compiled` falls back, not at
+    the call."""
+    import jax
+    import jax.numpy as jnp
+
+    from r3jax.runner import programs
+
+    path = tmp_path / "program.executable"
+    args = (jnp.ones(3), {"b": jnp.ones(2, jnp.int32)})
+    executable = jax.jit(lambda x, y: x.sum() + y["b"].sum()).lower(*args).compile()
+    programs._store_executable(path, executable)
+    assert programs._load_executable(path, args).in_tree == executable.in_tree
+    for other in [
+        (jnp.ones(4), {"b": jnp.ones(2, jnp.int32)}),  # a shape
+        (jnp.ones(3), {"b": jnp.ones(2)}),  # a dtype
+        (jnp.ones(3), {"c": jnp.ones(2, jnp.int32)}),  # the structure
+    ]:
+        with pytest.raises(ValueError, match="its arguments are not these"):
+            programs._load_executable(path, other)

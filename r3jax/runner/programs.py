@@ -57,7 +57,8 @@ _REGISTERED: set[type] = set()
 
 
 def enable(directory: str | os.PathLike | None) -> None:
-    """Store and reuse traced programs under ``directory`` (``None``: off)."""
+    """Store and reuse programs and their executables under ``directory``
+    (``None``: off)."""
     global _directory
     _directory = None if directory is None else Path(directory)
 

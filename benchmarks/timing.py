@@ -24,10 +24,13 @@ class Process(NamedTuple):
     stderr: str
 
 
-def run_process(command: list[str], check: bool = True) -> Process:
-    """Run ``command`` from the repository root; its wall time and output."""
+def run_process(
+    command: list[str], check: bool = True, cwd: Path = ROOT, env: dict | None = None
+) -> Process:
+    """Run ``command`` in ``cwd`` (the repository root), with ``env`` (this
+    process's environment); its wall time and output."""
     start = time.perf_counter()
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    done = subprocess.run(command, cwd=cwd, env=env, capture_output=True, text=True)
     seconds = time.perf_counter() - start
     if check and done.returncode:
         raise RuntimeError(

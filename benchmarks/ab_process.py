@@ -2,10 +2,10 @@
 
 ``python benchmarks/ab_process.py A_ROOT B_ROOT [--pairs P] [--config PATH]
 [--set KEY=VALUE ...]`` (default ``configs/fig6.yaml --set trials=200``)
-byte-compiles both trees (as an installed package is; see ``plate_sweep.py``),
-runs each once to fill a cache of its own, then times ``python -m r3jax run
-CONFIG --force --quiet`` from each tree ``P`` times (default 8), A B, then
-B A, and so on (``timing.alternate``). Each run uses its tree's r3jax
+byte-compiles both trees (``timing.byte_compile``), runs each once to fill
+a cache of its own, then times ``python -m r3jax run CONFIG --force
+--quiet`` from each tree ``P`` times (default 8), A B, then B A, and so on
+(``timing.alternate``). Each run uses its tree's r3jax
 (``PYTHONPATH`` and the working directory set to the tree), its own cache
 and run directory in a scratch folder. A tree is a checkout, e.g. ``git
 archive main | tar -x -C /tmp/main``.
@@ -16,7 +16,6 @@ of the medians; the last line is one JSON object.
 """
 
 import argparse
-import compileall
 import json
 import os
 import sys
@@ -25,7 +24,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.timing import alternate, median, python, run_process  # noqa: E402
+from benchmarks.timing import (  # noqa: E402
+    alternate,
+    byte_compile,
+    median,
+    python,
+    run_process,
+)
 
 
 def warm_run(tree: Path, scratch: Path, config: str, sets: list[str]):
@@ -50,7 +55,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as scratch:
         runs = {}
         for name, tree in (("A", args.a), ("B", args.b)):
-            compileall.compile_dir(tree.resolve() / "r3jax", quiet=1)
+            byte_compile(tree, "r3jax")
             folder = Path(scratch) / name
             runs[name] = warm_run(tree.resolve(), folder, args.config, sets)
             runs[name]()  # fills the cache: every timed run is warm

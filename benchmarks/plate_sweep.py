@@ -32,11 +32,8 @@ with the commands, and the floor takes each peak's best over all rounds and
 trial counts: on a shared machine the peaks vary by a third from one
 measurement to the next, and the best is the floor that is hardest to meet.
 
-It first byte-compiles r3jax and the benchmarks (``compileall``), as an
-installed package is: where the environment sets ``PYTHONDONTWRITEBYTECODE``
-(this project's machines do), a source tree without ``__pycache__`` would
-otherwise compile some 40 modules in every r3jax process (0.14 s, measured
-with ``cProfile``).
+It first byte-compiles r3jax and the benchmarks, as an installed package is
+(``timing.byte_compile`` says why).
 
 With ``--rounds R`` the three commands and the peaks run ``R`` times, alternated
 (``timing.alternate``), and every figure is the median. Prints a table and,
@@ -45,7 +42,6 @@ as the last line, one JSON object: per ``T`` the seconds and ratios, and
 """
 
 import argparse
-import compileall
 import json
 import os
 import re
@@ -60,6 +56,7 @@ from benchmarks import floor  # noqa: E402
 from benchmarks.timing import (  # noqa: E402
     ROOT,
     alternate,
+    byte_compile,
     median,
     python,
     run_process,
@@ -269,8 +266,7 @@ def main() -> None:
         "--quick", action="store_true", help=f"smoke version: {' '.join(QUICK)}"
     )
     args = parser.parse_args()
-    for package in ("r3jax", "benchmarks"):
-        compileall.compile_dir(ROOT / package, quiet=1)
+    byte_compile(ROOT, "r3jax", "benchmarks")
     peak_samples: list[dict] = []
     results = {
         t: measure(t, args.rounds, args.quick, peak_samples) for t in args.trials

@@ -6,6 +6,7 @@ B, ...) so that a change of load hits each alike, and the scripts report
 medians and ratios of such rounds.
 """
 
+import compileall
 import statistics
 import subprocess
 import sys
@@ -37,6 +38,16 @@ def run_process(
             f"{' '.join(command)} exited with {done.returncode}:\n{done.stderr[-3000:]}"
         )
     return Process(seconds, done.returncode, done.stdout, done.stderr)
+
+
+def byte_compile(root: Path, *packages: str) -> None:
+    """Byte-compile ``packages`` (folders under ``root``), as an installed
+    package is. Where the environment sets ``PYTHONDONTWRITEBYTECODE`` (this
+    project's machines do), a source tree without ``__pycache__`` would
+    otherwise compile some 40 of r3jax's modules in every process it starts
+    (0.14 s, measured with ``cProfile``)."""
+    for package in packages:
+        compileall.compile_dir(Path(root) / package, quiet=1)
 
 
 def python(*args: str) -> list[str]:

@@ -162,6 +162,12 @@ def _machine() -> dict[str, Any]:
     }
 
 
+def _digest(payload: dict) -> str:
+    """A key: the SHA-256 of ``payload`` as canonical JSON."""
+    text = json.dumps(payload, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def _key(identity: dict, args, out_shardings) -> str:
     payload = {
         "identity": identity,
@@ -172,8 +178,7 @@ def _key(identity: dict, args, out_shardings) -> str:
         "args": _describe(args),
         "out_shardings": repr(out_shardings),
     }
-    text = json.dumps(payload, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()
+    return _digest(payload)
 
 
 def _storable(args) -> bool:
@@ -314,8 +319,7 @@ def _module_key(lowered: jax.stages.Lowered, identity: dict) -> str:
         "versions": _versions(),
         "jax_config": _jax_configuration(),
     }
-    text = json.dumps(payload, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()
+    return _digest(payload)
 
 
 #: Per compiling thread (cells compile side by side): whether JAX wrote the

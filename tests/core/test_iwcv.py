@@ -8,6 +8,7 @@ import pytest
 from r3jax.core.iwcv import (
     blocked_fold_order,
     blocked_stratified_folds,
+    held_out_score,
     iwcv_scores,
     iwcv_scores_from_stats,
     stratified_folds,
@@ -237,6 +238,50 @@ def test_folds_reject_bad_layouts():
         stratified_folds(jax.random.key(0), jnp.zeros(7, int), 5)
     with pytest.raises(ValueError, match="K >= 2"):
         stratified_folds(jax.random.key(0), jnp.zeros(6, int), 1)
+    with pytest.raises(ValueError, match="K must be an integer"):
+        stratified_folds(jax.random.key(0), jnp.zeros(6, int), 2.0)
+
+
+@pytest.mark.parametrize("normalizer", ["stable", "ordinary", "pooled"])
+def test_held_out_score_of_the_held_out_fits_matches_reference(x64, normalizer):
+    # Any learner's score from its own held-out policies: here AIW's, fitted
+    # by the reference without each fold, among masked-out episodes.
+    p = random_problem(seed=18, num_episodes=15)
+    folds = np.asarray(_folds(15, 5))
+    mask = np.arange(15) % 7 != 3
+    nu = 0.6
+    fits = [
+        reference.aiw_fit(
+            p["phi"],
+            p["actions"],
+            p["returns_fit"],
+            p["log_w"],
+            nu,
+            mask & (folds != f),
+        )
+        for f in range(5)
+    ]
+    log_w = [
+        reference.log_p_trajectory(p["phi"][e], p["actions"][e], *fits[folds[e]])
+        - p["log_p_behaviour"][e]
+        for e in range(15)
+    ]
+    score = held_out_score(
+        jnp.asarray(log_w), p["returns_eval"], jnp.asarray(folds), 5, normalizer, mask
+    )
+    names = ("returns_fit", "returns_eval", "log_p_behaviour", "log_w")
+    expected = reference.iwcv_scores(
+        p["phi"], p["actions"], *(p[n] for n in names), folds, [nu], 5, normalizer, mask
+    )
+    np.testing.assert_allclose(score, expected[0], rtol=1e-8)
+
+
+def test_held_out_score_rejects_bad_folds_and_normalizers():
+    log_w, returns, folds = jnp.zeros(10), jnp.ones(10), _folds(10, 5)
+    with pytest.raises(ValueError, match="normalizer must be one of"):
+        held_out_score(log_w, returns, folds, 5, "bogus")
+    with pytest.raises(ValueError, match="num_folds = 11 folds exceed"):
+        held_out_score(log_w, returns, folds, 11)
 
 
 def test_iwcv_rejects_unknown_normalizer():

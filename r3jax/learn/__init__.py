@@ -15,8 +15,14 @@ as the runner does.
 :mod:`r3jax.learn.pgpe` its parameter-space sibling, PGPE, IW-PGPE and
 AIW-PGPE (gains drawn per episode, the variance-optimal baseline); both use
 :mod:`r3jax.learn.gradient`. Import them by name, since they load optax.
+
+What every learner shares is :mod:`r3jax.learn.base`'s: the static
+:class:`LearnerConfig` (R^3's :class:`R3Config`, the same class) and the
+traced :class:`LearnerHyperparams`, whose fields begin every learner's
+hyper-parameters.
 """
 
+from r3jax.learn.base import LearnerConfig, LearnerHyperparams
 from r3jax.learn.buffer import Buffer
 from r3jax.learn.loop import (
     Improver,
@@ -52,6 +58,8 @@ __all__ = [
     "Episodes",
     "Hyperparams",
     "Improver",
+    "LearnerConfig",
+    "LearnerHyperparams",
     "Loop",
     "Metrics",
     "R3BasisInfo",

@@ -41,8 +41,12 @@ gains (``Buffer.gains``), and ``log_q [A]``, the draw's log density, replaces
 explore too, so ``J`` is the hyper-policy's expected return.
 
 ``hp`` must carry the loop's own fields (``gamma``, ``init_k`` (``(low,
-high)``), ``init_sigma``, ``task_params``;
-:class:`r3jax.learn.r3.Hyperparams` has them).
+high)``), ``init_sigma``, ``task_params``; every learner's hyper-parameters
+have them, :class:`r3jax.learn.base.LearnerHyperparams`).
+
+The loop's state, its metrics and the stages of one iteration are
+:mod:`r3jax.learn.iteration`'s; what a dataset records,
+:mod:`r3jax.learn.buffer`'s. Both are importable from here too.
 
 :func:`make_scenario_loop` runs several scenarios of one improver (their
 ``hp`` stacked) as one program, the improver optionally one scenario at a
@@ -55,75 +59,15 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from r3jax.core.policy import GaussianPolicy
-from r3jax.core.returns import discounted_returns, transform_returns
-from r3jax.core.stats import episode_stats, trajectory_log_likelihood
-from r3jax.learn.buffer import Buffer, append, empty_buffer
-from r3jax.learn.rollout import Episodes, collect, episode_start, rollout_batch
-from r3jax.tasks.base import Task
-
-Features = Callable[[jax.Array], jax.Array]
-
-
-class Improver(NamedTuple):
-    """A learner's part of the loop, as two pure functions.
-
-    Attributes:
-      init: ``init(policy, hp) -> learner_state``, called once with
-        ``theta_1``.
-      improve: ``improve(key, buffer, policy, learner_state, hp) -> (policy,
-        learner_state, info)``: ``theta_{L+1}`` from the buffer holding
-        ``D^1..D^L`` (``buffer.mask`` marks the filled slots,
-        ``buffer.dataset_id`` the iteration that collected each).
-      explore: ``None`` (every episode acts with ``policy``) or, for
-        exploration in parameter space, ``explore(key, policy, learner_state,
-        hp) -> (episode_policy, log_q)``: one episode's own policy and the
-        ``[A]`` log density of drawing it (module doc).
-    """
-
-    init: Callable[[GaussianPolicy, Any], Any]
-    improve: Callable[
-        [jax.Array, Buffer, GaussianPolicy, Any, Any],
-        tuple[GaussianPolicy, Any, Any],
-    ]
-    explore: (
-        Callable[
-            [jax.Array, GaussianPolicy, Any, Any], tuple[GaussianPolicy, jax.Array]
-        ]
-        | None
-    ) = None
-
-
-class TrainState(NamedTuple):
-    policy: GaussianPolicy  # theta_L
-    learner: Any  # the improver's state
-    buffer: Buffer  # D^1, ..., D^{L-1}
-    iteration: jax.Array  # L - 1, counting from 0
-    key: jax.Array
-    eval_key: jax.Array  # fixed for the whole run: common random numbers
-
-
-class Metrics(NamedTuple):
-    """What one iteration reports; the loop stacks them to ``[L, ...]``."""
-
-    expected_return: jax.Array  # [A] Monte Carlo J(theta_L), untransformed
-    expected_return_se: jax.Array  # [] Monte Carlo s.e. of J summed over subsystems
-    sample_return: jax.Array  # [A] mean R(d) over the M episodes of D^L
-    eval_steps: jax.Array  # [] mean decisions per evaluation episode (N if none end)
-    eval_completed: jax.Array  # [] fraction of evaluation episodes that never ended
-    k: jax.Array  # [A, b] gains of theta_L
-    sigma: jax.Array  # [A] sigma of theta_L
-    info: Any  # the improver's report on the update theta_L -> theta_{L+1}
-
-    def arrays(self) -> dict[str, Any]:
-        """Every field by name, the improver's ``info`` fields flattened in."""
-        out = self._asdict()
-        info = out.pop("info")
-        if hasattr(info, "_asdict"):
-            out.update(info._asdict())
-        elif info is not None and info != ():
-            out["info"] = info
-        return out
+from r3jax.learn.buffer import record_dataset, summarise_dataset
+from r3jax.learn.iteration import (
+    Collected,
+    Improver,
+    Metrics,
+    TrainState,
+    iteration_stages,
+    num_features,
+)
 
 
 class Loop(NamedTuple):
@@ -135,234 +79,16 @@ class Loop(NamedTuple):
     train: Callable[[jax.Array, Any], tuple[TrainState, Metrics]]
 
 
-def record_dataset(
-    key: jax.Array,
-    task: Task,
-    task_params: Any,
-    policy: GaussianPolicy,
-    features: Features,
-    num_episodes: int,
-    num_steps: int,
-    gamma: jax.Array,
-) -> Buffer:
-    """Collect a dataset ``D`` of ``M`` episodes with ``policy`` and summarise it
-    (:func:`summarise_dataset`)."""
-    episodes = collect(
-        key, task, task_params, policy, features, num_episodes, num_steps
-    )
-    return summarise_dataset(episodes, policy, features, gamma)
-
-
-def summarise_dataset(
-    episodes: Episodes,
-    policy: GaussianPolicy,
-    features: Features,
-    gamma: jax.Array,
-    exploration: tuple[GaussianPolicy, jax.Array] | None = None,
-) -> Buffer:
-    """A :class:`Buffer` of the ``M`` recorded ``episodes`` of ``policy``.
-
-    All slots masked in, ``dataset_id`` 0; per subsystem, the sufficient
-    statistics, returns ``R(d)``, EM weights ``R'(d)`` and ``log P(d; policy)``,
-    the last two over the steps taken before the episode terminated.
-    With ``exploration = (episode_policies [M], log_q [M, A])`` (parameter
-    exploration, :class:`Improver`), the gains are each episode's own and
-    ``log_q`` is recorded as the behaviour's log density.
-    """
-    num_episodes = episodes.actions.shape[0]
-    phi = features(episodes.obs)  # [M, N, A, b]
-    # Per subsystem; the steps after termination are masked out (D11).
-    stats = jax.vmap(episode_stats, (2, 2, None), 1)(
-        phi, episodes.actions, episodes.alive
-    )
-    returns = discounted_returns(episodes.rewards, gamma)  # [M, A]
-    if exploration is None:
-        gains = jnp.broadcast_to(policy.k, (num_episodes, *policy.k.shape))
-        log_p = jax.vmap(trajectory_log_likelihood, (1, 0, 0), 1)(
-            stats, policy.k, policy.sigma
-        )
-    else:
-        gains, log_p = exploration[0].k, exploration[1]
-    return Buffer(
-        stats=stats,
-        returns=returns,
-        em_weights=transform_returns(returns),
-        log_p_behaviour=log_p,
-        gains=gains,
-        dataset_id=jnp.zeros(num_episodes, jnp.int32),
-        mask=jnp.ones(num_episodes, bool),
-    )
-
-
-def num_features(config) -> int:
-    """``b``: the size of ``config.features`` of the task's observation."""
-    task = config.task
-    probe = jnp.zeros((task.num_subsystems, task.obs_dim))
-    return jax.eval_shape(config.features, probe).shape[-1]
-
-
-class Collected(NamedTuple):
-    """One iteration up to the improver: ``D^L`` collected and buffered, and
-    ``J(theta_L)`` estimated.
-
-    ``state`` holds ``D^1..D^L`` in its buffer and the next iteration's key;
-    ``metrics`` lacks only the improver's ``info``.
-    """
-
-    state: TrainState
-    key: jax.Array  # the improver's key for this iteration
-    metrics: Metrics  # info is None
-
-
-class _Stages(NamedTuple):
-    """An iteration in stages, so that :func:`make_scenario_loop` can batch
-    the improver otherwise than collection and evaluation."""
-
-    init: Callable[[jax.Array, Any], TrainState]
-    evaluation_starts: Callable[[jax.Array, Any], tuple[Any, jax.Array]]
-    collect: Callable[[TrainState, Any, Any], Collected]
-    improve: Callable[[Collected, Any], tuple[GaussianPolicy, Any, Any]]
-    finish: Callable[[Collected, GaussianPolicy, Any, Any], tuple[TrainState, Metrics]]
-
-
-def _stages(config, improver: Improver) -> _Stages:
-    """The stages of :func:`make_loop`'s iteration."""
-    explore = improver.explore
-    task, features = config.task, config.features
-    num_sub, num_feat = task.num_subsystems, num_features(config)
-    m, n = config.episodes, config.steps
-    capacity = config.iterations * m
-
-    def init(key: jax.Array, hp) -> TrainState:
-        key_policy, key_eval, key_run = jax.random.split(key, 3)
-        dtype = hp.init_sigma.dtype
-        low, high = (jnp.broadcast_to(b, (num_sub, num_feat)) for b in hp.init_k)
-        k = jax.random.uniform(key_policy, (num_sub, num_feat), dtype, low, high)
-        policy = GaussianPolicy(k, jnp.broadcast_to(hp.init_sigma, (num_sub,)))
-        return TrainState(
-            policy=policy,
-            learner=improver.init(policy, hp),
-            buffer=empty_buffer(capacity, m, num_sub, num_feat, dtype),
-            iteration=jnp.zeros((), jnp.int32),
-            key=key_run,
-            eval_key=key_eval,
-        )
-
-    def starts(keys, hp):
-        return jax.vmap(episode_start, (0, None, None, None, None))(
-            keys, task, hp.task_params, n, hp.init_sigma.dtype
-        )
-
-    def evaluation_starts(eval_key: jax.Array, hp) -> tuple[Any, jax.Array]:
-        """The ``E`` evaluation episodes' starts and noise, time-major ``[N, E,
-        A]`` as the step loop reads it.
-
-        They come from the run's fixed ``eval_key`` (common random numbers),
-        the same at every iteration, so a run draws them once, before its
-        loop: XLA does not hoist them by itself (they are larger than the
-        key); drawn in the loop, they and their copies for every scenario
-        cost a quarter of a Fig. 6 cell's run at 200 trials. Laid out
-        ``[E, N, A]``, the noise was transposed at every iteration
-        (benchmarks/README.md, "Measurements behind code choices").
-        """
-        states, noise = starts(jax.random.split(eval_key, config.eval_episodes), hp)
-        return states, jnp.swapaxes(noise, 0, 1)
-
-    def collect_stage(state: TrainState, hp, starts_eval=None) -> Collected:
-        """``D^L`` and ``J(theta_L)``; ``starts_eval`` from
-        :func:`evaluation_starts` (``None``: drawn here)."""
-        key, key_collect, key_improve = jax.random.split(state.key, 3)
-        policy = state.policy
-        if starts_eval is None:
-            starts_eval = evaluation_starts(state.eval_key, hp)
-
-        # D^L and the Monte Carlo evaluation of theta_L run as one batch of
-        # rollouts, so the compiled program holds one copy of the task's step
-        # (the MJX arm compiles for many seconds per copy).
-        states_collect, noise_collect = starts(jax.random.split(key_collect, m), hp)
-        states_eval, noise_eval = starts_eval
-        first_states = jax.tree.map(
-            lambda a, b: jnp.concatenate([a, b]), states_collect, states_eval
-        )
-        # The noise stays in its two parts, time-major: the evaluation's is
-        # the same at every iteration, and rollout_batch reads both step by
-        # step.
-        noise = (jnp.swapaxes(noise_collect, 0, 1), noise_eval)
-        if explore is None:
-            exploration, acting, policy_axis = None, policy, None
-        else:
-            # Each episode draws its own policy; the evaluation's draws are
-            # common random numbers too (fixed keys, apart from the starts').
-            keys = jnp.concatenate(
-                [
-                    jax.random.split(jax.random.fold_in(key_collect, 1), m),
-                    jax.random.split(
-                        jax.random.fold_in(state.eval_key, 1), config.eval_episodes
-                    ),
-                ]
-            )
-            drawn = jax.vmap(explore, (0, None, None, None))(
-                keys, policy, state.learner, hp
-            )
-            exploration = jax.tree.map(lambda x: x[:m], drawn)
-            acting, policy_axis = drawn[0], 0
-        collected, evaluated = rollout_batch(
-            first_states,
-            noise,
-            task,
-            hp.task_params,
-            acting,
-            features,
-            m,
-            hp.gamma,
-            policy_axis,
-            time_major=True,
-        )
-        batch = summarise_dataset(collected, policy, features, hp.gamma, exploration)
-        batch = batch._replace(dataset_id=jnp.full(m, state.iteration, jnp.int32))
-        buffer = append(state.buffer, batch, state.iteration * m)
-
-        num_eval, dtype = config.eval_episodes, evaluated.returns.dtype
-        total = jnp.sum(evaluated.returns, axis=1)  # [E]
-        metrics = Metrics(
-            expected_return=jnp.mean(evaluated.returns, axis=0),
-            expected_return_se=jnp.std(total, ddof=min(1, num_eval - 1))
-            / jnp.sqrt(num_eval),
-            sample_return=jnp.mean(batch.returns, axis=0),
-            eval_steps=jnp.mean(evaluated.steps),
-            eval_completed=jnp.mean(evaluated.completed.astype(dtype)),
-            k=policy.k,
-            sigma=policy.sigma,
-            info=None,
-        )
-        return Collected(state._replace(buffer=buffer, key=key), key_improve, metrics)
-
-    def improve_stage(collected: Collected, hp):
-        state = collected.state
-        return improver.improve(
-            collected.key, state.buffer, state.policy, state.learner, hp
-        )
-
-    def finish(collected: Collected, policy_next, learner, info):
-        state = collected.state
-        next_state = state._replace(
-            policy=policy_next, learner=learner, iteration=state.iteration + 1
-        )
-        return next_state, collected.metrics._replace(info=info)
-
-    return _Stages(init, evaluation_starts, collect_stage, improve_stage, finish)
-
-
 def make_loop(config, improver: Improver) -> Loop:
     """The loop's ``init``, ``update``, chunked ``run`` and whole ``train``.
 
     Args:
       config: static configuration with ``task``, ``features``,
         ``iterations``, ``episodes`` (``M``), ``steps`` (``N``) and
-        ``eval_episodes`` (:class:`r3jax.learn.r3.R3Config` has them).
+        ``eval_episodes`` (:class:`r3jax.learn.base.LearnerConfig` has them).
       improver: the learner's part (:class:`Improver`).
     """
-    stages = _stages(config, improver)
+    stages = iteration_stages(config, improver)
 
     def update(state: TrainState, hp, starts_eval=None) -> tuple[TrainState, Metrics]:
         collected = stages.collect(state, hp, starts_eval)
@@ -420,7 +146,7 @@ def make_scenario_loop(
       improver: the learner's part (:class:`Improver`).
       improve_in_turn: run the improver scenario by scenario (static).
     """
-    stages = _stages(config, improver)
+    stages = iteration_stages(config, improver)
 
     def init(keys: jax.Array, hp) -> TrainState:
         return jax.vmap(jax.vmap(stages.init, (0, None)), (None, 0))(keys, hp)
@@ -476,6 +202,7 @@ __all__ = [
     "TrainState",
     "make_loop",
     "make_scenario_loop",
+    "num_features",
     "record_dataset",
     "summarise_dataset",
 ]

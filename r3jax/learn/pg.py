@@ -48,7 +48,7 @@ the R^3 scenarios: the runner runs it as a family of its own
 """
 
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -57,6 +57,15 @@ import optax
 from r3jax.core.iwcv import stratified_folds
 from r3jax.core.policy import GaussianPolicy
 from r3jax.core.stats import EpisodeStats, residual_sums, trajectory_log_likelihood
+from r3jax.learn.base import (
+    LearnerConfig,
+    check_hyperparams,
+    checked_loop,
+    learner_hyperparams,
+    newest_dataset,
+    per_subsystem,
+    with_learner_fields,
+)
 from r3jax.learn.buffer import Buffer
 from r3jax.learn.gradient import (
     ascend_with_iwcv,
@@ -66,58 +75,36 @@ from r3jax.learn.gradient import (
     weighted_gradient,
 )
 from r3jax.learn.loop import Improver, Loop, make_loop
-from r3jax.learn.r3 import (
-    R3Config,
-    _per_subsystem,
-    check_hyperparams,
-    checked_loop,
-    hyperparams,
-    newest_dataset,
-)
 from r3jax.tasks.base import Task
 
 
+@with_learner_fields
 class PGHyperparams(NamedTuple):
-    """Traced numbers of PG and AIW-PG (the loop's own fields included).
+    """Traced numbers of PG and AIW-PG (and of PGPE's three).
+
+    The fields of :class:`r3jax.learn.base.LearnerHyperparams` (the loop's
+    own, ``nu``, ``select_nu``, ``nu_grid``, ``sigma_floor``; ``reuse``
+    false is PG), then the optimiser's.
 
     Attributes:
-      nu: fixed flattening parameter, used when ``select_nu`` is false.
-      select_nu: choose ``nu`` by IWCV over ``nu_grid`` (AIW-PG).
-      nu_grid: ``[G]`` IWCV candidates.
-      gamma: discount factor.
-      sigma_floor: lower bound on every learned ``sigma``.
-      init_k, init_sigma: the initial policy, as in
-        :class:`r3jax.learn.r3.Hyperparams`.
-      task_params: the task's parameter pytree.
-      reuse: use the whole buffer (AIW-PG) or ``D^L`` alone (PG).
       learning_rate: the optimiser's step size.
     """
 
-    nu: jax.Array
-    select_nu: jax.Array
-    nu_grid: jax.Array
-    gamma: jax.Array
-    sigma_floor: jax.Array
-    init_k: tuple[jax.Array, jax.Array]
-    init_sigma: jax.Array
-    task_params: Any
-    reuse: jax.Array
     learning_rate: jax.Array
 
 
 def pg_hyperparams(
-    task: Task, *, learning_rate: float = 0.05, **values
+    task: Task, *, learning_rate: float = 0.05, **shared
 ) -> PGHyperparams:
     """:class:`PGHyperparams` as arrays, with the defaults of the R^3 runs.
 
-    ``values`` are the shared fields of :func:`r3jax.learn.r3.hyperparams`
-    (``nu``, ``select_nu``, ``nu_grid``, ``gamma``, ``sigma_floor``,
-    ``init_k``, ``init_sigma``, ``task_params``,
-    ``reuse``), converted and checked the same way; ``learning_rate`` must
-    be positive.
+    ``shared`` are the fields every learner shares
+    (:func:`r3jax.learn.base.learner_hyperparams`: ``nu``, ``select_nu``,
+    ``nu_grid``, ``gamma``, ``sigma_floor``, ``init_k``, ``init_sigma``,
+    ``task_params``, ``reuse``), converted and checked as R^3's are;
+    ``learning_rate`` must be positive.
     """
-    shared = hyperparams(task, **values)
-    fields = {name: getattr(shared, name) for name in PGHyperparams._fields[:-1]}
+    fields = learner_hyperparams(task, **shared)._asdict()
     rate = jnp.asarray(learning_rate, float)
     return check_hyperparams(PGHyperparams(**fields, learning_rate=rate))
 
@@ -168,7 +155,7 @@ def policy_gradient(
 
 
 def pg_improver(
-    config: R3Config,
+    config: LearnerConfig,
     optimizer: Callable[..., optax.GradientTransformation] = optax.adam,
 ) -> Improver:
     """PG and AIW-PG (module doc) as an :class:`Improver`.
@@ -218,7 +205,7 @@ def pg_improver(
     def improve(key, buffer: Buffer, policy: GaussianPolicy, opt_state, hp):
         use = jnp.where(hp.reuse, buffer.mask, newest_dataset(buffer))
         fold_ids = stratified_folds(key, buffer.dataset_id, config.folds)
-        per_sub = _per_subsystem((buffer.stats, buffer.returns, buffer.log_p_behaviour))
+        per_sub = per_subsystem((buffer.stats, buffer.returns, buffer.log_p_behaviour))
         (k, sigma, opt_state), info = jax.vmap(
             step_and_choose, (None, None, 0, 0, 0, None, 0)
         )(use, fold_ids, policy.k, policy.sigma, opt_state, hp, per_sub)
@@ -228,12 +215,12 @@ def pg_improver(
 
 
 def make_pg(
-    config: R3Config,
+    config: LearnerConfig,
     optimizer: Callable[..., optax.GradientTransformation] = optax.adam,
 ) -> Loop:
     """The loop of :mod:`r3jax.learn.loop` with the :func:`pg_improver`;
     each function checks a concrete ``hp`` first
-    (:func:`r3jax.learn.r3.checked_loop`)."""
+    (:func:`r3jax.learn.base.checked_loop`)."""
     return checked_loop(make_loop(config, pg_improver(config, optimizer)))
 
 

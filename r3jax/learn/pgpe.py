@@ -79,6 +79,7 @@ import optax
 
 from r3jax.core.iwcv import stratified_folds
 from r3jax.core.policy import GaussianPolicy
+from r3jax.learn.base import LearnerConfig, checked_loop, newest_dataset, per_subsystem
 from r3jax.learn.buffer import Buffer
 from r3jax.learn.gradient import (
     ascend_with_iwcv,
@@ -88,7 +89,6 @@ from r3jax.learn.gradient import (
 )
 from r3jax.learn.loop import Improver, Loop, make_loop
 from r3jax.learn.pg import PGHyperparams
-from r3jax.learn.r3 import R3Config, _per_subsystem, checked_loop, newest_dataset
 
 
 class PGPEState(NamedTuple):
@@ -156,7 +156,7 @@ def root_mean_square(tau: jax.Array) -> jax.Array:
 
 
 def pgpe_improver(
-    config: R3Config,
+    config: LearnerConfig,
     optimizer: Callable[..., optax.GradientTransformation] = optax.adam,
 ) -> Improver:
     """PGPE, IW-PGPE and AIW-PGPE (module doc) as an :class:`Improver`.
@@ -209,7 +209,7 @@ def pgpe_improver(
     def improve(key, buffer: Buffer, policy: GaussianPolicy, state: PGPEState, hp):
         use = jnp.where(hp.reuse, buffer.mask, newest_dataset(buffer))
         fold_ids = stratified_folds(key, buffer.dataset_id, config.folds)
-        per_sub = _per_subsystem((buffer.gains, buffer.returns, buffer.log_p_behaviour))
+        per_sub = per_subsystem((buffer.gains, buffer.returns, buffer.log_p_behaviour))
         (eta, tau, opt_state), info = jax.vmap(
             step_and_choose, (None, None, 0, 0, 0, None, 0)
         )(use, fold_ids, policy.k, state.tau, state.opt_state, hp, per_sub)
@@ -220,12 +220,12 @@ def pgpe_improver(
 
 
 def make_pgpe(
-    config: R3Config,
+    config: LearnerConfig,
     optimizer: Callable[..., optax.GradientTransformation] = optax.adam,
 ) -> Loop:
     """The loop of :mod:`r3jax.learn.loop` with the :func:`pgpe_improver`;
     each function checks a concrete ``hp`` first
-    (:func:`r3jax.learn.r3.checked_loop`)."""
+    (:func:`r3jax.learn.base.checked_loop`)."""
     return checked_loop(make_loop(config, pgpe_improver(config, optimizer)))
 
 

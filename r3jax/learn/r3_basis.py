@@ -59,12 +59,11 @@ from r3jax.core.domains import check_range
 from r3jax.core.features import Blocks
 from r3jax.core.iwcv import select_basis_and_nu
 from r3jax.core.stats import EpisodeStats
+from r3jax.learn.base import R3Config
 from r3jax.learn.loop import Improver, Loop, make_loop, num_features
-from r3jax.learn.r3 import (
-    Hyperparams,
-    R3Config,
+from r3jax.learn.r3 import Hyperparams, hyperparams
+from r3jax.learn.subsystem import (
     SubsystemData,
-    hyperparams,
     iwcv_curve,
     refit,
     reported_scores,

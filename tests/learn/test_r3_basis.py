@@ -43,7 +43,6 @@ STEP = R3Config(
     episodes=5,
     folds=5,
     normalizer="pooled",
-    nu_grid_size=len(NU_GRID),
 )
 IMPROVE = r3_basis_improver(STEP, BLOCKS)
 

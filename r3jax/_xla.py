@@ -10,7 +10,8 @@ the flags have to be in the environment before that.
 
 Importing r3jax changes none of these settings. :func:`configure_cpu` applies
 all of them, for code that opts in (the ``r3jax run`` command and the tests
-do); importing :mod:`r3jax.tasks.wam` applies the MJX flag alone.
+do); building the arm task (:class:`r3jax.tasks.wam.Wam`) applies the MJX flag
+alone, and importing it applies nothing.
 """
 
 import importlib.util
@@ -18,6 +19,8 @@ import os
 import re
 import sys
 import warnings
+
+from r3jax import _jax_private
 
 CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 COMPILE_FLAG = "--xla_backend_optimization_level=2"
@@ -35,23 +38,9 @@ _warned: set[str] = set()
 
 
 def _backend_started() -> bool | None:
-    """Whether JAX has started its backend; ``None`` when that cannot be told.
-
-    jax 0.9 and 0.10 expose ``jax._src.xla_bridge.backends_are_initialized``;
-    older and newer versions may not, hence the fallbacks.
-    """
-    try:
-        from jax._src import xla_bridge
-    except ImportError:
-        return None
-    probe = getattr(xla_bridge, "backends_are_initialized", None)
-    if probe is not None:
-        try:
-            return bool(probe())
-        except Exception:
-            return None
-    backends = getattr(xla_bridge, "_backends", None)
-    return None if backends is None else len(backends) > 0
+    """Whether JAX has started its backend; ``None`` when that cannot be told
+    (:func:`r3jax._jax_private.backends_started`)."""
+    return _jax_private.backends_started()
 
 
 def _accelerator_plugin_installed() -> bool:
@@ -211,8 +200,9 @@ def quiet_cpu_cache_warnings() -> bool:
     Before JAX loads, this sets ``TF_CPP_MIN_LOG_LEVEL=3`` unless the variable
     is set. Afterwards the variable has been read already (and ``import jax``
     sets it to 1 when unset), so this sets XLA's level directly, through
-    jaxlib's ``absl_set_min_log_level``, unless the user had set the variable
-    before JAX loaded (or to anything but 1); the variable is updated to match.
+    jaxlib's ``absl_set_min_log_level`` (:mod:`r3jax._jax_private`), unless
+    the user had set the variable before JAX loaded (or to anything but 1);
+    the variable is updated to match.
     Set ``TF_CPP_MIN_LOG_LEVEL`` (e.g. to 0) to see XLA's C++ log again.
 
     Returns:
@@ -224,9 +214,7 @@ def quiet_cpu_cache_warnings() -> bool:
     if _user_chose_log_level():
         return os.environ[LOG_LEVEL_VAR] == QUIET_LOG_LEVEL
     try:
-        from jax._src.lib import utils
-
-        utils.absl_set_min_log_level(int(QUIET_LOG_LEVEL))
+        _jax_private.set_xla_log_level(int(QUIET_LOG_LEVEL))
     except Exception:  # noqa: BLE001  (a jaxlib without it: leave the log as is)
         return False
     os.environ[LOG_LEVEL_VAR] = QUIET_LOG_LEVEL

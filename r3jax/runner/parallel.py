@@ -37,8 +37,9 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import multihost_utils
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+
+from r3jax import _jax_private
 
 TRIALS = "trials"
 
@@ -212,11 +213,8 @@ def initialize_distributed(
     finally:
         connected.set()
         watchdog.cancel()
-    from jax._src.distributed import global_state
-
-    return int(
-        getattr(global_state, "num_processes", None) or settings.num_processes or 1
-    )
+    connected_processes = _jax_private.distributed_process_count()
+    return int(connected_processes or settings.num_processes or 1)
 
 
 def check_xla_flags() -> None:
@@ -322,16 +320,14 @@ def to_host(tree: Any) -> Any:
     """Every leaf as a whole NumPy array on every process."""
     if jax.process_count() == 1:
         return jax.tree.map(np.asarray, tree)
-    return jax.tree.map(
-        lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree
-    )
+    return jax.tree.map(lambda x: np.asarray(_jax_private.process_allgather(x)), tree)
 
 
 def agree(flags: list[bool]) -> list[bool]:
     """Process 0's ``flags`` on every process (which cells are done)."""
     if jax.process_count() == 1:
         return flags
-    mask = multihost_utils.broadcast_one_to_all(np.asarray(flags, bool))
+    mask = _jax_private.broadcast_one_to_all(np.asarray(flags, bool))
     return [bool(flag) for flag in np.asarray(mask)]
 
 

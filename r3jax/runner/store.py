@@ -21,15 +21,16 @@ Layout of ``runs/<name>/``::
 
 Every file is written to a temporary name in the same directory and then
 renamed, so a crash or Ctrl-C leaves either the old file or the new one, never
-half of one; a write that fails (a full disk) removes its temporary file and
-is a one-line :class:`RunDirectoryError` naming the file. A run is complete
-exactly when ``summary.json`` exists.
+half of one (:mod:`r3jax.runner.atomic`); a write that fails (a full disk)
+removes its temporary file and is a one-line :class:`RunDirectoryError`
+naming the file. A run is complete exactly when ``summary.json`` exists.
 
-The manifest makes the directory r3jax's: a directory is used only if it has
-one, or is new or empty (but for a ``.lock``). Each file is listed there
-before it is first written, so ``--force`` removes exactly the files r3jax
-wrote (and their temporary files) and nothing else, and a directory that
-holds files but no manifest is never written into, ``--force`` or not.
+The manifest (:mod:`r3jax.runner.manifest`) makes the directory r3jax's: a
+directory is used only if it has one, or is new or empty (but for a
+``.lock``). Each file is listed there before it is first written, so
+``--force`` removes exactly the files r3jax wrote (and their temporary files)
+and nothing else, and a directory that holds files but no manifest is never
+written into, ``--force`` or not.
 
 Rerunning the same config with the same code into the directory skips the
 cells in ``cells/``; a different config, or a different code identity
@@ -42,14 +43,13 @@ and bytes) and of what it was computed for: the cell's name, the resolved
 config's hash, the seed and the code digest. A cell is reused only if it reads
 back whole, matches its digest and was computed for this cell of this run; any
 other cell file (truncated, empty, edited, from an older r3jax, copied from
-another run or renamed) is an error naming the file, never silently merged.
+another run or renamed) is an error naming the file, never silently merged
+(:mod:`r3jax.runner.cell_files`).
 """
 
 import hashlib
-import io
 import json
 import os
-import tempfile
 import threading
 from collections.abc import Callable, Iterable
 from glob import escape
@@ -59,17 +59,38 @@ import numpy as np
 import yaml
 
 from r3jax.runner import safe_yaml
+from r3jax.runner.atomic import atomic_write
+from r3jax.runner.cell_files import (
+    CellFileError,
+    array_digest,
+    cell_bytes,
+    npz_bytes,
+    read_cell,
+)
 from r3jax.runner.lock import DirectoryLock, LockHeld, LockUnusable
+from r3jax.runner.manifest import (
+    LOCK_NAME,
+    MANIFEST_FORMAT,
+    MANIFEST_MAX_BYTES,
+    MANIFEST_NAME,
+    manifest_bytes,
+    parse_manifest,
+)
 from r3jax.runner.provenance import CodeIdentity, changed_files, code_identity
 
-#: The lock file of a run directory (see :mod:`r3jax.runner.lock`).
-LOCK_NAME = ".lock"
-#: The manifest that marks a directory as an r3jax run and lists its files.
-MANIFEST_NAME = "r3jax-run.json"
-#: The manifest's layout, bumped when it changes incompatibly.
-MANIFEST_FORMAT = 1
-#: A manifest larger than this was not written by r3jax (about 16 MiB).
-MANIFEST_MAX_BYTES = 1 << 24
+# Importable from here as before: the run directory's files and layout.
+__all__ = [
+    "LOCK_NAME",
+    "MANIFEST_FORMAT",
+    "MANIFEST_MAX_BYTES",
+    "MANIFEST_NAME",
+    "RunDirectory",
+    "RunDirectoryError",
+    "array_digest",
+    "atomic_write",
+    "check_run_path",
+    "config_digest",
+]
 
 
 class RunDirectoryError(RuntimeError):
@@ -106,112 +127,10 @@ def check_run_path(path: Path, option: str = "--out") -> None:
         raise RunDirectoryError(f"{where}: {existing} is not writable")
 
 
-_UMASK_LOCK = threading.Lock()
-
-
-def _umask() -> int:
-    """The process's umask, read without changing it where Linux allows."""
-    try:
-        with open("/proc/self/status") as status:
-            for line in status:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError, IndexError):
-        pass
-    # Elsewhere it can only be read by setting it: briefly to the strictest
-    # mask, so that a file another thread creates meanwhile is never looser.
-    with _UMASK_LOCK:
-        mask = os.umask(0o777)
-        os.umask(mask)
-    return mask
-
-
-def atomic_write(
-    path: Path, write: Callable, binary: bool = True, mode: int | None = None
-) -> None:
-    """Write ``path`` through ``write(file)`` on a temporary file, then rename.
-
-    The file gets the mode any tool's new file gets, ``0o666 & ~umask``
-    (``tempfile.mkstemp`` alone would leave it ``0o600``), or exactly ``mode``
-    when given, whatever the umask (the program store's ``0o600``). On any
-    error the temporary file is removed, and an ``OSError`` (a full disk, a
-    failing device) names ``path`` as its ``filename``, not the temporary file.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.fchmod(fd, 0o666 & ~_umask() if mode is None else mode)
-        with os.fdopen(fd, "wb" if binary else "w") as handle:
-            write(handle)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException as error:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(error, OSError):
-            error.filename, error.filename2 = str(path), None
-        raise
-
-
-def array_digest(arrays: dict[str, np.ndarray]) -> str:
-    """SHA-256 over every array's name, dtype, shape and bytes, by name."""
-    digest = hashlib.sha256()
-    for name in sorted(arrays):
-        array = np.ascontiguousarray(arrays[name])
-        header = json.dumps([name, array.dtype.str, list(array.shape)])
-        digest.update(header.encode())
-        digest.update(array.tobytes())
-    return digest.hexdigest()
-
-
-def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    return buffer.getvalue()
-
-
 def config_digest(config: dict) -> str:
     """SHA-256 of a resolved config as canonical JSON (sorted keys)."""
     text = json.dumps(config, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()
-
-
-def _is_run_file(name) -> bool:
-    """Whether ``name`` is one r3jax writes into a run directory: a file of
-    the directory itself or of its ``cells/``, relative, never up or across
-    (a manifest is trusted with nothing else)."""
-    if not isinstance(name, str) or "\\" in name or "\x00" in name:
-        return False
-    parts = name.split("/")
-    if any(part in ("", ".", "..") for part in parts):
-        return False
-    if len(parts) == 1:
-        return name not in (LOCK_NAME, MANIFEST_NAME)
-    return len(parts) == 2 and parts[0] == "cells"
-
-
-def _parse_manifest(data: bytes) -> dict | None:
-    """A manifest's record, or ``None`` unless it is one that r3jax wrote."""
-    if len(data) > MANIFEST_MAX_BYTES:
-        return None
-    try:
-        record = json.loads(data.decode("utf-8"))
-    except (ValueError, RecursionError):  # not UTF-8, not JSON, nested too deep
-        return None
-    if not isinstance(record, dict) or record.get("format") != MANIFEST_FORMAT:
-        return None
-    files, written = record.get("code_files"), record.get("written")
-    valid = (
-        isinstance(record.get("r3jax_version"), str)
-        and isinstance(record.get("code_digest"), str)
-        and isinstance(files, dict)
-        and all(isinstance(k, str) and isinstance(v, str) for k, v in files.items())
-        and isinstance(written, list)
-        and all(_is_run_file(name) for name in written)
-    )
-    return record if valid else None
 
 
 def _write_failed(path: Path | str, error: OSError) -> RunDirectoryError:
@@ -308,7 +227,7 @@ class RunDirectory:
                     "--out, or empty it"
                 ) from None
             return None
-        record = _parse_manifest(data)
+        record = parse_manifest(data)
         if record is None:
             raise RunDirectoryError(
                 f"{path} is not a readable r3jax run manifest, so r3jax cannot tell "
@@ -391,14 +310,7 @@ class RunDirectory:
             written = self._written | set(names)
             if written == self._written and (self.path / MANIFEST_NAME).exists():
                 return
-            record = {
-                "format": MANIFEST_FORMAT,
-                "r3jax_version": self.code.version,
-                "code_digest": self.code.digest,
-                "written": sorted(written),
-                "code_files": self.code.files,
-            }
-            data = json.dumps(record, indent=1).encode()
+            data = manifest_bytes(self.code, written)
             self._atomic(self.path / MANIFEST_NAME, data)
             self._written = written
 
@@ -455,18 +367,15 @@ class RunDirectory:
         return json.dumps(dict(self._binding, cell=name), sort_keys=True)
 
     def save_cell(self, name: str, arrays: dict, compile_s: float, run_s: float):
-        payload = dict(
-            arrays,
-            _compile_seconds=np.float64(compile_s),
-            _run_seconds=np.float64(run_s),
-            _binding=np.asarray(self._cell_binding(name)),
-        )
-        payload["_digest"] = np.asarray(array_digest(payload))
-        self._write(f"cells/{name}.npz", _npz_bytes(payload))
+        """Write cell ``name``'s file: its arrays, timings [s] and digest
+        (:func:`r3jax.runner.cell_files.cell_bytes`)."""
+        data = cell_bytes(arrays, compile_s, run_s, self._cell_binding(name))
+        self._write(f"cells/{name}.npz", data)
 
     def load_cell(self, name: str) -> tuple[dict[str, np.ndarray], float, float]:
         """A finished cell's arrays and timings, verified against its digest
-        and against what it was computed for.
+        and against what it was computed for
+        (:func:`r3jax.runner.cell_files.read_cell`).
 
         Raises:
           RunDirectoryError: the file cannot be read whole, lacks a key, does
@@ -474,40 +383,13 @@ class RunDirectory:
             seed or code; the message names it and says how to recompute it.
         """
         path = self.cell_path(name)
-
-        def refused(why, what="is corrupt"):
-            return RunDirectoryError(
-                f"{path} {what} ({why}); rerun with --force to recompute "
-                "every cell, or delete the file to recompute this one"
-            )
-
         try:
-            with np.load(path) as stored:
-                payload = {key: stored[key] for key in stored.files}
-        except Exception as error:  # noqa: BLE001  (truncated, empty, not npz...)
-            raise refused(f"cannot be read: {type(error).__name__}") from None
-        missing = {"_digest", "_binding", "_compile_seconds", "_run_seconds"}
-        missing -= set(payload)
-        if missing:
-            raise refused(f"no {', '.join(sorted(missing))}")
-        digest = payload.pop("_digest")
-        if digest.shape != () or str(digest) != array_digest(payload):
-            raise refused("its arrays do not match its digest")
-        arrays = {k: v for k, v in payload.items() if not k.startswith("_")}
-        if not arrays:
-            raise refused("no arrays")
-        try:
-            binding = json.loads(str(payload["_binding"]))
-        except ValueError:
-            raise refused("its _binding is not JSON") from None
-        expected = json.loads(self._cell_binding(name))
-        if binding != expected:
-            raise refused(_mismatch(binding, expected), "is not a cell of this run")
-        return (
-            arrays,
-            float(payload["_compile_seconds"]),
-            float(payload["_run_seconds"]),
-        )
+            return read_cell(path, json.loads(self._cell_binding(name)))
+        except CellFileError as error:
+            raise RunDirectoryError(
+                f"{path} {error}; rerun with --force to recompute every cell, "
+                "or delete the file to recompute this one"
+            ) from None
 
     def finish(
         self,
@@ -531,7 +413,7 @@ class RunDirectory:
         }
         extra = ["curves.csv"] if curves_csv else []
         self._record("arrays.npz", *extra, *plots, "summary.json")
-        self._write("arrays.npz", _npz_bytes(flat))
+        self._write("arrays.npz", npz_bytes(flat))
         if curves_csv:
             self._write("curves.csv", curves_csv.encode())
         try:
@@ -543,16 +425,3 @@ class RunDirectory:
             "summary.json", json.dumps(summary, indent=1, allow_nan=False).encode()
         )
         return pngs
-
-
-def _mismatch(binding, expected: dict) -> str:
-    """Why a cell's binding is not this cell's of this run, in words."""
-    if not isinstance(binding, dict):
-        return "its _binding is not a mapping"
-    if binding.get("cell") != expected["cell"]:
-        return f"it holds cell {binding.get('cell')}, not {expected['cell']}"
-    if binding.get("seed") != expected["seed"]:
-        return f"computed with seed {binding.get('seed')}, not {expected['seed']}"
-    if binding.get("config") != expected["config"]:
-        return "computed for another config"
-    return "computed by other code"

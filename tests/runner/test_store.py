@@ -123,12 +123,8 @@ def test_stored_programs_are_private_whatever_the_umask(tmp_path, umask_027):
 
     from r3jax.runner import programs
 
-    previous = programs._directory
-    programs.enable(tmp_path / "programs")
-    try:
-        programs.lower(lambda x: x + 1, (jnp.ones(2),), {"test": "umask"})
-    finally:
-        programs._directory = previous
+    store = programs.ProgramStore(tmp_path / "programs")
+    store.lower(lambda x: x + 1, (jnp.ones(2),), {"test": "umask"})
     (stored,) = (tmp_path / "programs").glob("*.jaxexport")
     assert stat.S_IMODE(stored.stat().st_mode) == 0o600
 

@@ -414,6 +414,33 @@ def _python(code: str, env: dict) -> subprocess.CompletedProcess:
     )  # fmt: skip
 
 
+def test_importing_the_task_changes_neither_the_environment_nor_stdout():
+    """Only building a :class:`Wam` sets the XLA flag, and MJX's "Failed to
+    import warp" line never reaches stdout (the import is on first use)."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["PYTHONPATH"] = os.pathsep.join(sys.path)
+    done = _python(
+        """
+        import os, sys, warnings
+        warnings.simplefilter("error")
+        import jax, r3jax  # import jax itself sets TF_CPP_MIN_LOG_LEVEL
+        environ, stdout = dict(os.environ), sys.stdout
+        import r3jax.tasks.wam as wam
+        changed = set(os.environ.items()) ^ set(environ.items())
+        assert not changed, changed
+        assert sys.stdout is stdout and "mujoco.mjx" not in sys.modules
+        wam.Wam()
+        assert sys.stdout is stdout and "mujoco.mjx" in sys.modules
+        from r3jax._xla import CPU_FLAG
+        assert os.environ["XLA_FLAGS"] == CPU_FLAG, os.environ["XLA_FLAGS"]
+        print("built")
+        """,
+        env,
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == "built\n"
+
+
 def test_xla_flag_is_set_before_the_backend_starts():
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     env["PYTHONPATH"] = os.pathsep.join(sys.path)

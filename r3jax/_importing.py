@@ -150,7 +150,7 @@ def import_path(path: str, config_dir: str | Path | None = None) -> Any:
         obj = attribute_of(obj, part, path)
         if obj is MISSING:
             raise ContractError(
-                f"module {module_name!r} has no attribute {attribute!r}"
+                f"{path}: module {module_name!r} has no attribute {attribute!r}"
             )
     return obj
 

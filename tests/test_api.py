@@ -17,10 +17,11 @@ import pytest
 
 import r3jax
 from r3jax.core import features
-from r3jax.learn import basis_hyperparams, make_scenario_loop, r3_improver
+from r3jax.learn import basis_hyperparams, family, make_scenario_loop, r3_improver
 from r3jax.learn.pg import pg_hyperparams
-from r3jax.runner import api, cli, experiments, learners
-from r3jax.runner.config import FIXED_SCENARIOS, ConfigError, from_mapping
+from r3jax.runner import api, cells, cli, stages
+from r3jax.runner.config import ConfigError, from_mapping
+from r3jax.runner.kinds.iterated.config import scenarios
 from r3jax.runner.store import RunDirectoryError
 
 TINY = {
@@ -51,14 +52,14 @@ def runs(tmp_path_factory):
     elsewhere.mkdir()
     caches = []
 
-    def enable(cache_dir, real=cli.enable_compilation_cache):
+    def enable(cache_dir, real=stages.enable_compilation_cache):
         caches.append(cache_dir)
         return real(cache_dir)
 
     with pytest.MonkeyPatch.context() as patch:
         patch.chdir(elsewhere)
         patch.setenv("R3JAX_CACHE_DIR", cache)
-        patch.setattr(cli, "enable_compilation_cache", enable)
+        patch.setattr(stages, "enable_compilation_cache", enable)
         result = r3jax.run(dict(TINY), quiet=True)
     assert caches == [cache]
     return tmp / "cli", result, elsewhere
@@ -179,7 +180,7 @@ def test_the_trial_keys_are_the_runner_s():
     config = from_mapping({**TINY, "seed": 7, "episodes": [5, 10]})
     for m in config.episodes:
         ours = jax.random.key_data(r3jax.trial_keys(7, 2, m))
-        runner = jax.random.key_data(experiments.trial_keys(config, m))
+        runner = jax.random.key_data(cells.trial_keys(config, m))
         np.testing.assert_array_equal(ours, runner)
     five, ten = (jax.random.key_data(r3jax.trial_keys(7, 2, m)) for m in (5, 10))
     assert not np.array_equal(five, ten)  # each cell its own noise
@@ -236,7 +237,7 @@ def _documented(name: str, config, task):
 
 @pytest.mark.parametrize("with_age", [False, True])
 def test_every_scenario_has_the_documented_hyperparams(with_age):
-    names = [*(n for n in FIXED_SCENARIOS if n != "R3-age"), "nu=0.3"]
+    names = [*(n for n in family.known_names() if n != "R3-age"), "nu=0.3"]
     names += ["R3-age"] if with_age else []
     config = from_mapping(
         {
@@ -253,20 +254,19 @@ def test_every_scenario_has_the_documented_hyperparams(with_age):
             "optimizer": {"name": "adam", "learning_rate": 0.02},
         }
     )
-    task, params = experiments.make_task(config)
-    for name in names:
-        runner = learners.family_of(name).hyperparams(config, task, params, name)
+    task, params = cells.make_task(config)
+    for member, scenario in scenarios(config):
+        name = scenario.name
+        runner = member.hyperparams(config, task, params, scenario)
         documented = _documented(name, config, task)
         assert type(runner) is type(documented), name
         assert jax.tree.structure(runner) == jax.tree.structure(documented), name
         leaves = zip(jax.tree.leaves(runner), jax.tree.leaves(documented), strict=True)
         for got, want in leaves:
             np.testing.assert_array_equal(got, want, err_msg=name)
-        static = learners.static_config(config, task, 5, learners.family_of(name))
+        static = member.static_config(config, task, 5)
         assert static.age_decay_grid_size == (
-            len(config.age_decay_grid)
-            if with_age and learners.family_of(name).name == "r3"
-            else 1
+            len(config.age_decay_grid) if with_age and member.name == "r3" else 1
         )
 
 
@@ -282,7 +282,6 @@ def test_the_scenario_loop_over_the_family_is_bitwise_the_runner(runs):
         steps=5,
         eval_episodes=4,
         normalizer="pooled",
-        nu_grid_size=3,
     )
     grid = TINY["nu_grid"]
     scenarios = [

@@ -99,3 +99,54 @@ def test_the_block_runs_and_prints_what_the_text_says(
         assert not re.search(r"\bnan\b|\binf\b", printed), printed
     else:
         _matches(printed, expected, section in EXACT_SECTIONS)
+
+
+def _plugin_examples() -> dict[str, tuple[str, str]]:
+    """``{file name: (module, config)}`` of the example plugins: a Python block
+    whose first line names its file (``# mylearner.py``), and the first YAML
+    block after it."""
+    fences = list(FENCE.finditer(DOC.read_text(encoding="utf-8")))
+    out = {}
+    for i, fence in enumerate(fences):
+        language, body = fence.groups()
+        first = body.splitlines()[0]
+        if language == "python" and re.fullmatch(r"# \w+\.py", first):
+            config = next(f.group(2) for f in fences[i + 1 :] if f.group(1) == "yaml")
+            out[first[2:]] = (body, config)
+    return out
+
+
+PLUGINS = _plugin_examples()
+
+
+def test_the_document_has_a_learner_family_and_a_kind():
+    assert set(PLUGINS) == {"mylearner.py", "mykind.py"}
+    learner = PLUGINS["mylearner.py"][0].strip().splitlines()
+    assert 10 <= len(learner) <= 40  # a complete family, short enough to read
+
+
+@pytest.mark.parametrize("name", sorted(PLUGINS))
+def test_the_example_plugin_runs_through_r3jax_run(
+    name, tmp_path, cache_dir, monkeypatch, capsys
+):
+    """Written outside the package, named by import path, run by the command
+    line: the run directory holds every scenario's (or the kind's) finite
+    results."""
+    import json
+
+    from r3jax.runner import cli
+
+    module, config = PLUGINS[name]
+    (tmp_path / name).write_text(module)
+    (tmp_path / "plugin.yaml").write_text(config)
+    monkeypatch.chdir(tmp_path)
+    argv = ["run", "plugin.yaml", "--quiet", "--cache-dir", str(cache_dir)]
+    assert cli.main(argv) == 0
+    summary = json.loads((tmp_path / "runs" / "plugin" / "summary.json").read_text())
+    assert summary["non_finite"] == []
+    if name == "mylearner.py":
+        assert set(summary["return"]["5"]) == {"Tempered"}
+        assert all(math.isfinite(j) for j in summary["return"]["5"]["Tempered"])
+    else:
+        assert len(summary["J"]) == 2 and all(math.isfinite(j) for j in summary["J"])
+    assert "Tempered" in capsys.readouterr().out or name == "mykind.py"

@@ -183,11 +183,14 @@ def test_configure_cpu_quiets_the_cache_load_error(tmp_path):
 
 def test_the_runner_modules_do_not_import_optax():
     """A run of R^3's family alone does not pay for importing optax
-    (:mod:`r3jax.runner.learners` imports PG and PGPE where it builds them;
-    tests/runner/test_learners.py runs those)."""
+    (:mod:`r3jax.learn.families.pg` and ``.pgpe`` import their learners
+    where they build them; tests/runner/test_learners.py runs those)."""
     code = """
     import json, sys
-    from r3jax.runner import cli, experiments, kinds, learners, plots
+    from r3jax.learn import family
+    from r3jax.runner import cells, cli, kind, plots, stages
+    from r3jax.runner.kinds import iterated, one_step
+    family.builtin()
     print(json.dumps("optax" in sys.modules))
     """
     assert _python(code, _env()) is False

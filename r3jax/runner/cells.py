@@ -1,17 +1,20 @@
-"""What every experiment kind shares: the task, trial keys, timed compiles, cells.
+"""Cells, and what every experiment kind uses to run one: the task, the sweep's
+points, trial keys, and timed compiles.
 
-A *cell* is one value of ``M`` (the only swept key that changes static
+A *cell* is one value of ``M`` (the only listed key that changes static
 shapes). Each cell runs all of its sweep points, scenarios and trials in one
 jitted call; nothing loops in Python over them, nor over iterations, ``nu`` or
 folds, except that an iterated run may be cut into compiled chunks of
-iterations so that progress can be reported between them. The kinds
-themselves live in :mod:`r3jax.runner.kinds`.
+iterations so that progress can be reported between them. A kind
+(:mod:`r3jax.runner.kind`) is handed a :class:`Cell` and returns a
+:class:`~r3jax.runner.kind.CellResult`.
 """
 
 import contextlib
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple
 
 import jax
@@ -19,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from r3jax import tasks
-from r3jax.runner import api, programs, provenance
+from r3jax.runner import keys as cell_keys
+from r3jax.runner import programs, provenance
 from r3jax.runner.config import (
     BaseConfig,
     ConfigError,
@@ -27,19 +31,11 @@ from r3jax.runner.config import (
     shown,
     to_mapping,
 )
+from r3jax.runner.kind import CellResult, cell_name
 from r3jax.runner.parallel import padded_trial_keys, place
 
 Report = Callable[[str], None]
-
-
-class CellResult(NamedTuple):
-    arrays: dict[str, np.ndarray]
-    compile_seconds: float
-    run_seconds: float
-
-
-def cell_name(episodes: int) -> str:
-    return f"M{episodes}"
+__all__ = ["CellResult", "Cell", "Point", "Timeline", "cell_name"]
 
 
 def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
@@ -57,15 +53,6 @@ def make_task(config: BaseConfig, source: str = "<config>") -> tuple[Any, Any]:
     except ValueError as error:
         raise ConfigError(source, "task", str(error)) from None
     return task, task_params(task, config.task_params, source)
-
-
-def code_identity(
-    config: BaseConfig, task, source: str = "<config>"
-) -> provenance.CodeIdentity:
-    """The run's code identity (:func:`r3jax.runner.provenance.code_identity`):
-    r3jax's own files, and the user's modules the run starts from
-    (:func:`code_modules`; ``source`` is the config's file)."""
-    return provenance.code_identity(code_modules(config, task, source))
 
 
 def task_params(task, overrides: dict, source: str = "<config>", prefix="task_params"):
@@ -163,94 +150,130 @@ class Point(NamedTuple):
     task_params: Any  # the task's parameter pytree at this point
 
 
-def make_points(config: BaseConfig, task, source: str = "<config>") -> list[Point]:
+def make_points(
+    kind, config: BaseConfig, task, source: str = "<config>"
+) -> list[Point]:
     """Every sweep point of ``config`` (one, ``{}``, without a sweep), checked,
     its task parameters by the task's ``validate_params`` too."""
     from r3jax.runner.sweep import point_config, sweep_points
 
     points = []
-    for values in sweep_points(config, source):
-        resolved = point_config(config, values, source)
+    for values in sweep_points(kind, config, source):
+        resolved = point_config(kind, config, values, source)
         params = task_params(task, resolved.task_params, source)
         validate_task_params(task, params, values, source)
         points.append(Point(values, resolved, params))
     return points
 
 
-def code_modules(config: BaseConfig, task, source: str = "<config>") -> tuple[str, ...]:
+def code_modules(kind, config: BaseConfig, task, source: str = "<config>") -> tuple:
     """The modules a run's own code starts from, sorted: the task's class's
     and, for a task given as ``package.module:Name``, that module (it may
-    build the task with arguments of its own); for each feature map, the
-    module of a ``package.module:name`` and the one defining the function (a
-    registered map, a ``functools.partial``'s function). r3jax's own are
-    among them and harmless: :mod:`r3jax.runner.provenance` hashes r3jax
-    whole, and follows the others' imports."""
-    from r3jax.core import features
-
-    maps = tuple(getattr(config, "feature_maps", ()))
-    named = [path.partition(":")[0] for path in (config.task, *maps) if ":" in path]
-    made = [features.make(name, config_dir(source)) for name in maps]
-    defining = provenance.defining_modules(task, *made)
+    build the task with arguments of its own); the kind's, for a user's kind;
+    and those defining the user objects the kind's programs call
+    (``kind.code``: feature maps, learners). r3jax's own are among them and
+    harmless: :mod:`r3jax.runner.provenance` hashes r3jax whole, and follows
+    the others' imports."""
+    named = [
+        path.partition(":")[0] for path in (config.task, config.kind) if ":" in path
+    ]
+    defining = provenance.defining_modules(
+        task, kind, *kind.code(config, config_dir(source))
+    )
     return tuple(sorted({*named, *defining}))
 
 
-def identity(config: BaseConfig, task, episodes: int, role: str) -> dict:
-    """What names a cell's program in :mod:`r3jax.runner.programs`: the
-    resolved config less the seed, the cell, the program's role, and under
-    ``"modules"`` the run's own modules (:func:`code_modules`), whose code
-    identity the store adds to the program's key."""
-    resolved = to_mapping(config)
-    resolved.pop("seed")  # the seed only changes the program's inputs
-    return {
-        "config": resolved,
-        "cell": episodes,
-        "role": role,
-        "modules": list(code_modules(config, task)),
-    }
+def code_identity(kind, config, task, source: str = "<config>"):
+    """The run's code identity (:func:`r3jax.runner.provenance.code_identity`):
+    r3jax's own files, and the user's modules the run starts from
+    (:func:`code_modules`; ``source`` is the config's file)."""
+    return provenance.code_identity(code_modules(kind, config, task, source))
 
 
-#: ``(label, phase, start, end)`` of every compile and run of this process,
-#: ``time.perf_counter()`` seconds; the CLI stores them relative to its start
-#: (``summary.json["timing"]["timeline"]``), so that a benchmark can tell the
-#: run phase from the rest even when cells compile and run side by side.
-TIMELINE: list[tuple[str, str, float, float]] = []
+class Timeline:
+    """``(label, phase, start, end)`` of every compile and run of one run,
+    ``time.perf_counter()`` seconds; the runner stores them relative to its
+    start (``summary.json["timing"]["timeline"]``), so that a benchmark can
+    tell the run phase from the rest even when cells compile and run side by
+    side."""
+
+    def __init__(self):
+        self.records: list[tuple[str, str, float, float]] = []
+        self._lock = threading.Lock()  # cells record from their threads
+
+    def timed(self, label: str, phase: str, call):
+        """``call()``, its result and seconds, recorded; any phase but
+        ``"compile"`` holds :data:`EXECUTION` (its wait not counted)."""
+        with contextlib.nullcontext() if phase == "compile" else EXECUTION:
+            start = time.perf_counter()
+            out = call()
+            end = time.perf_counter()
+        with self._lock:
+            self.records.append((label, phase, start, end))
+        return out, end - start
 
 
 #: Held while a compiled program runs. Cells compile side by side
-#: (:func:`r3jax.runner.cli.for_each_cell`) but run one at a time: every
-#: program already spans all the mesh's devices, so a second one would only
-#: compete for the same cores and the same intra-op thread pool, on which
-#: jaxlib's batched kernels wait (a batched LAPACK solve hung that way; see
-#: :func:`r3jax.core.aiw.looped_solve_spd`).
+#: (:func:`for_each_cell`) but run one at a time: every program already spans
+#: all the mesh's devices, so a second one would only compete for the same
+#: cores and the same intra-op thread pool, on which jaxlib's batched kernels
+#: wait (a batched LAPACK solve hung that way; see
+#: :func:`r3jax.core.aiw.looped_solve_spd`). A process-wide lock, not a run's
+#: state: it is free between runs.
 EXECUTION = threading.Lock()
 
 
-def timed(label: str, phase: str, call):
-    """``call()``, its result and seconds, recorded in :data:`TIMELINE`; any
-    phase but ``"compile"`` holds :data:`EXECUTION` (its wait not counted)."""
-    with contextlib.nullcontext() if phase == "compile" else EXECUTION:
-        start = time.perf_counter()
-        out = call()
-        end = time.perf_counter()
-    TIMELINE.append((label, phase, start, end))
-    return out, end - start
+class Cell(NamedTuple):
+    """What a kind's ``run_cell`` is handed: one value of ``M`` and how to run it.
 
+    Attributes:
+      episodes: ``M``.
+      points: the sweep's points (one, ``{}``, without a sweep).
+      report: the run's progress (:class:`r3jax.runner.metrics.Progress`;
+        called with a line, and ``.record(rows)`` for learning curves).
+      mesh: the devices the trial axis is sharded over.
+      timeline: where its compiles and runs are recorded.
+      modules: the run's own modules (:func:`code_modules`), whose code
+        identity the program store adds to each program's key.
+    """
 
-def timed_call(
-    function, args, report: Report, label: str, identity: dict, out_shardings=None
-):
-    """Compile ``function`` for ``args``, run it, and time both phases."""
-    report(f"{label}: compiling")
-    compiled, compile_seconds = timed(
-        label,
-        "compile",
-        lambda: programs.compiled(function, args, identity, out_shardings),
-    )
-    report(f"{label}: compiled in {compile_seconds:.1f} s; running")
-    out, run_seconds = timed(
-        label, "run", lambda: jax.block_until_ready(compiled(*args))
-    )
-    return out, compiled, compile_seconds, run_seconds
+    episodes: int
+    points: list
+    report: Any
+    mesh: Any
+    timeline: Timeline
+    modules: tuple[str, ...]
+
+    def identity(self, config: BaseConfig, role: str) -> dict:
+        """What names one of the cell's programs in
+        :mod:`r3jax.runner.programs`: the resolved config less the seed (it
+        only changes the inputs), the cell, the program's role, and the
+        run's own modules."""
+        resolved = to_mapping(config)
+        resolved.pop("seed")
+        return {
+            "config": resolved,
+            "cell": self.episodes,
+            "role": role,
+            "modules": list(self.modules),
+        }
+
+    def timed_call(
+        self, function, args, label: str, identity: dict, out_shardings=None
+    ):
+        """Compile ``function`` for ``args``, run it, and time both phases:
+        ``(out, compiled, compile_seconds, run_seconds)``."""
+        self.report(f"{label}: compiling")
+        compiled, compile_seconds = self.timeline.timed(
+            label,
+            "compile",
+            lambda: programs.compiled(function, args, identity, out_shardings),
+        )
+        self.report(f"{label}: compiled in {compile_seconds:.1f} s; running")
+        out, run_seconds = self.timeline.timed(
+            label, "run", lambda: jax.block_until_ready(compiled(*args))
+        )
+        return out, compiled, compile_seconds, run_seconds
 
 
 def over_points(function, swept: bool, in_axes, num_points: int | None = None):
@@ -286,17 +309,13 @@ def shared_across_points(stacked) -> tuple[Any, Any]:
 def trial_keys(config: BaseConfig, episodes: int) -> jax.Array:
     """``[T]`` keys of a cell: independent of the other cells, shared by every
     scenario and sweep point (the public :func:`r3jax.trial_keys`)."""
-    return api.trial_keys(config.seed, config.trials, episodes)
-
-
-def _cell_key(config: BaseConfig, episodes: int) -> jax.Array:
-    return api.cell_key(config.seed, episodes)
+    return cell_keys.trial_keys(config.seed, config.trials, episodes)
 
 
 def sharded_trial_keys(config: BaseConfig, episodes: int, mesh) -> jax.Array:
     """The cell's trial keys as raw key data ``[T_padded, ...]``, sharded over
     the mesh (padding trials draw from a key no real trial uses)."""
-    pad_key = jax.random.fold_in(_cell_key(config, episodes), 2**31 - 1)
+    pad_key = jax.random.fold_in(cell_keys.cell_key(config.seed, episodes), 2**31 - 1)
     keys = padded_trial_keys(trial_keys(config, episodes), mesh, pad_key)
     return place(jax.random.key_data(keys), mesh, 0)
 
@@ -306,9 +325,22 @@ def with_key_data(program):
     return lambda key_data, *rest: program(jax.random.wrap_key_data(key_data), *rest)
 
 
-def run_cell(config, task, points, episodes, report, mesh) -> CellResult:
-    """Run one cell (one ``M``) on ``mesh``: every point, scenario and trial in
-    one compiled program (see :mod:`r3jax.runner.kinds`)."""
-    from r3jax.runner.kinds import kind_of
+def for_each_cell(run_one, pending: list[int], workers: int) -> None:
+    """``run_one(m)`` for every pending cell, ``workers`` at a time.
 
-    return kind_of(config).run_cell(config, task, points, episodes, report, mesh)
+    XLA releases the GIL while it compiles and runs, so on a CPU-only machine
+    one cell's Python tracing overlaps another's compile. When one
+    cell fails or Ctrl-C arrives, the cells not yet started are cancelled and
+    the running ones finish and are saved (a compiled call cannot be
+    interrupted in any case) before the error propagates.
+    """
+    if workers <= 1:
+        for m in pending:
+            run_one(m)
+        return
+    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="r3jax-cell")
+    try:
+        for future in [pool.submit(run_one, m) for m in pending]:
+            future.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)

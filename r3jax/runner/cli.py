@@ -12,17 +12,12 @@ import argparse
 import gc
 import os
 import sys
-from concurrent.futures import ThreadPoolExecutor
-from pathlib import Path
 
 from r3jax.runner import presets, provenance
 from r3jax.runner.config import ConfigError
 from r3jax.runner.parallel import LaunchError
+from r3jax.runner.stages import DEFAULT_CACHE_DIR, print_error
 from r3jax.runner.store import RunDirectoryError
-
-#: Where JAX's persistent compilation cache lives unless --cache-dir or
-#: R3JAX_CACHE_DIR says otherwise; "none" switches the cache off.
-DEFAULT_CACHE_DIR = Path.home() / ".cache" / "r3jax" / "jax"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -213,32 +208,6 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     return args
 
 
-def enable_compilation_cache(cache_dir: str | None) -> str | None:
-    """Turn on JAX's persistent compilation cache; returns its directory."""
-    import jax
-
-    if cache_dir and cache_dir.lower() == "none":
-        from r3jax.runner import programs
-
-        programs.enable(None)
-        return None
-    path = Path(cache_dir) if cache_dir else DEFAULT_CACHE_DIR
-    if "\0" in str(path):  # only Python callers can pass one
-        raise RunDirectoryError(f"--cache-dir {str(path)!r}: holds a NUL byte")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        message = f"--cache-dir {path}: cannot create it ({error.strerror or error})"
-        raise RunDirectoryError(message) from None
-    jax.config.update("jax_compilation_cache_dir", str(path))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    from r3jax.runner import programs
-
-    programs.enable(path / "r3jax-programs")
-    return str(path)
-
-
 def run(args, drawing_process: bool = False) -> int:
     """Run the parsed ``r3jax run`` command line: :func:`r3jax.run` with
     its options (:mod:`r3jax.runner.api`)."""
@@ -266,73 +235,6 @@ def run(args, drawing_process: bool = False) -> int:
     return 0
 
 
-def check_memory(config, task, num_points: int, source: str, limit: str | None):
-    """Refuse, before compiling, a cell too big for the memory (ConfigError).
-
-    The estimate (:mod:`r3jax.runner.memory`) is compared with
-    :data:`~r3jax.runner.memory.HEADROOM` of ``--max-memory``, or of the
-    memory available now; the message names the key that contributes most.
-    """
-    from r3jax.runner import memory
-
-    if limit is not None:
-        try:
-            total = memory.parse_size(limit)
-        except ValueError as error:
-            raise ConfigError(source, "--max-memory", str(error)) from None
-        where = f"--max-memory {limit}"
-    else:
-        total = memory.available_bytes()
-        where = "the memory available"
-        if total is None:
-            return
-    for m in config.episodes:
-        parts = memory.cell_bytes(config, task, num_points, m)
-        need = sum(parts.values())
-        if need > memory.HEADROOM * total:
-            key = max(parts, key=parts.get)
-            raise ConfigError(
-                source,
-                key,
-                f"a cell of M = {m} would hold about {memory.human(need)} "
-                f"({memory.human(parts[key])} through {key}), more than "
-                f"{memory.HEADROOM:.0%} of {where} ({memory.human(total)}): "
-                f"reduce {key}, trials or the sweep, or raise --max-memory",
-            )
-
-
-def for_each_cell(run_one, pending: list[int], workers: int) -> None:
-    """``run_one(m)`` for every pending cell, ``workers`` at a time.
-
-    XLA releases the GIL while it compiles and runs, so on a CPU-only machine
-    one cell's Python tracing overlaps another's compile. When one
-    cell fails or Ctrl-C arrives, the cells not yet started are cancelled and
-    the running ones finish and are saved (a compiled call cannot be
-    interrupted in any case) before the error propagates.
-    """
-    if workers <= 1:
-        for m in pending:
-            run_one(m)
-        return
-    pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="r3jax-cell")
-    try:
-        for future in [pool.submit(run_one, m) for m in pending]:
-            future.result()
-    finally:
-        pool.shutdown(wait=True, cancel_futures=True)
-
-
-def _print_error(error) -> None:
-    print(f"r3jax: error: {error}", file=sys.stderr, flush=True)
-
-
-def _exit_at_once(message: str) -> None:
-    """Exit with status 2 and ``message``, from any thread, whatever the main
-    thread is doing (waiting inside XLA's C++, which no exception reaches)."""
-    _print_error(message)
-    os._exit(2)
-
-
 def main(argv: list[str] | None = None, drawing_process: bool = False) -> int:
     """Run the command line ``argv``; returns the exit status.
 
@@ -347,7 +249,7 @@ def main(argv: list[str] | None = None, drawing_process: bool = False) -> int:
     try:
         return run(args, drawing_process)
     except (ConfigError, RunDirectoryError, LaunchError) as error:
-        _print_error(error)
+        print_error(error)
         return 2
     except KeyboardInterrupt:
         print(

@@ -7,14 +7,14 @@ the paper leaves open (``docs/design.md``, D9) are documented at their fields.
 
 A config names its experiment *kind* and its *task* separately:
 
-* ``kind: one_step`` (:class:`OneStepConfig`; the protocol of Figs. 4 and 5):
-  a fixed target policy ``theta_L`` and one dataset ``D^{L-1}`` from a
-  perturbed policy ``theta_{L-1}``;
-* ``kind: iterated`` (:class:`IteratedConfig`; Figs. 6 and 9): whole learning
-  runs in several scenarios (NIW, IW, R3, RWR, AIW, RWR-best, R3-age, or any
-  ``nu=<value>``);
+* ``kind: one_step | iterated | package.module:NAME`` (:mod:`r3jax.runner.kind`):
+  the kind owns its config class, a subclass of :class:`BaseConfig` with the
+  keys of its own, and their validation;
 * ``task: plate | wam | package.module:Name`` (:mod:`r3jax.tasks`), with
   ``task_params:`` overriding the task's parameters by field name.
+
+This module holds what every kind shares: the base keys, the coercion of
+YAML values to the fields' types, and loading with ``key=value`` overrides.
 
 ``experiment`` is a free name: the run directory's default name, the plots'
 titles and ``summary.json["experiment"]``. A ``sweep:`` block varies traced
@@ -22,12 +22,10 @@ keys inside one compiled program (:mod:`r3jax.runner.sweep`).
 """
 
 import dataclasses
-import functools
 import math
 import reprlib
 import types
 import typing
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -70,7 +68,8 @@ class BaseConfig:
     """Keys shared by every experiment kind.
 
     Attributes:
-      kind: ``one_step`` or ``iterated`` (required).
+      kind: ``one_step``, ``iterated`` or ``package.module:NAME``, a user's
+        kind (:mod:`r3jax.runner.kind`; required).
       experiment: a free name for the run (default: the config file's name).
       task: ``plate`` (Sec. 3.3), ``wam`` (Sec. 4) or ``package.module:Name``,
         any object (or class, instantiated without arguments) that follows
@@ -102,7 +101,7 @@ class BaseConfig:
         constant added to them (``docs/design.md``, D4 and D23).
       sigma_floor: lower bound on every learned ``sigma``.
       sweep: traced keys to vary, each mapped to a list of values: any key of
-        :data:`r3jax.runner.sweep.TRACED` for the kind, or
+        the kind's traced keys (``r3jax presets``' configs list theirs), or
         ``task_params.<name>``. All points of a cell run in one program.
       sweep_mode: ``grid`` (every combination, the default) or ``zip``
         (the lists side by side; equal lengths).
@@ -134,145 +133,17 @@ class BaseConfig:
     devices: int | str = "auto"
 
 
-@dataclass(frozen=True)
-class OneStepConfig(BaseConfig):
-    """``kind: one_step`` (Figs. 4 and 5): AIW(nu) fitted once, from
-    ``D^{L-1}`` alone (Sec. 3.3). Needs a task with one subsystem.
-
-    Attributes:
-      target_k: gains ``k_L`` of the fixed target policy ``theta_L`` (one per
-        feature of the task's state).
-      target_sigma: its ``sigma_L`` (shared by ``theta_{L-1}``).
-      perturbation: ``k_{L-1} = k_L - beta`` with ``beta ~ U[0, perturbation]``
-        elementwise.
-    """
-
-    target_k: tuple[float, ...] = (0.5, 0.5)
-    target_sigma: float = 0.2
-    perturbation: float = 0.2
-
-
-#: The scenarios of ``kind: iterated`` with a fixed meaning: R^3's family
-#: (the first seven), R^3-basis, and the gradient learners.
-FIXED_SCENARIOS = (
-    "NIW",
-    "IW",
-    "R3",
-    "RWR",
-    "AIW",
-    "RWR-best",
-    "R3-age",
-    "R3-basis",
-    "PG",
-    "AIW-PG",
-    "PGPE",
-    "IW-PGPE",
-    "AIW-PGPE",
-)
-#: ``optimizer.name`` when the config does not say, and its learning rate.
-DEFAULT_OPTIMIZER = {"name": "adam", "learning_rate": 0.05}
-OPTIMIZER_KEYS = tuple(DEFAULT_OPTIMIZER)
-#: The feature maps R3-basis chooses among when the config does not say.
-DEFAULT_FEATURE_MAPS = ("linear", "linear+bias", "quadratic", "rbf")
-
-
-@dataclass(frozen=True)
-class IteratedConfig(BaseConfig):
-    """``kind: iterated`` (Figs. 6 and 9): whole learning runs in several
-    scenarios, all sharing each trial's keys.
-
-    Attributes:
-      iterations: iterations per run (not stated in the paper).
-      scenarios: ``NIW`` (nu = 0), ``IW`` (nu = 1), ``R3`` (nu by IWCV),
-        ``RWR`` (plain RWR on the newest dataset only: no sample reuse),
-        ``AIW`` (the fixed ``nu`` of the ``nu`` key, so that a sweep can vary
-        it), ``RWR-best`` (RWR on the ``best_n`` buffered episodes of largest
-        return: PoWER's reuse heuristic), ``R3-age`` (a flattening per
-        dataset, ``nu_l = nu0 rho^(L-1-l)``, with ``(nu0, rho)`` by IWCV over
-        ``nu_grid x age_decay_grid``; docs/design.md, D19), or
-        ``nu=<value>`` for any other fixed flattening.
-      nu: the flattening parameter of the ``AIW`` scenario.
-      best_n: the ``n`` of ``RWR-best``, in ``[1, iterations * M]`` (the
-        buffer's capacity, for the smallest ``M``) when that scenario runs.
-      age_decay_grid: IWCV candidates for ``R3-age``'s decay ``rho``, each in
-        (0, 1]; 1 gives every dataset the same ``nu``, as R3. While R3-age
-        runs, every scenario's IWCV scores the whole grid (``len`` times the
-        work of R3's).
-      init_k: the initial gains are ``k ~ U[init_k[0], init_k[1]]`` elementwise
-        (the paper's Sec. 4 draws U[0, 0.1]; Sec. 3.3 does not say, and we
-        use the same range for the plate).
-      init_sigma: initial ``sigma`` (0.2 in Sec. 4); for PGPE, the initial
-        exploration ``tau`` of every gain.
-      optimizer: the gradient learners' optax optimiser: ``name`` (any optax
-        optimiser taking a ``learning_rate`` that they can drive, e.g.
-        ``adam`` or ``sgd``; :func:`optimizer_problem`) and
-        ``learning_rate`` (positive; traced: ``sweep:`` it as
-        ``optimizer.learning_rate``).
-      feature_maps: the candidates of ``R3-basis``, names of
-        :mod:`r3jax.core.features` (``linear``, ``linear+bias``,
-        ``quadratic``, ``rbf``, or ``package.module:name``); the first is
-        the initial policy's. The names and the paths' syntax are checked
-        always; a path's module is imported only when R3-basis runs.
-      chunk: iterations per compiled call; progress is reported between calls.
-        0 runs the whole run in one call.
-    """
-
-    iterations: int = 30
-    scenarios: tuple[str, ...] = ("NIW", "IW", "R3")
-    nu: float = 0.5
-    best_n: int = 5
-    age_decay_grid: tuple[float, ...] = (0.5, 0.75, 1.0)
-    init_k: tuple[float, ...] = (0.0, 0.1)
-    init_sigma: float = 0.2
-    optimizer: dict[str, Any] = field(default_factory=lambda: dict(DEFAULT_OPTIMIZER))
-    feature_maps: tuple[str, ...] = DEFAULT_FEATURE_MAPS
-    chunk: int = 0
-
-
-CONFIG_CLASSES = {"one_step": OneStepConfig, "iterated": IteratedConfig}
-KINDS = tuple(CONFIG_CLASSES)
-
-
-def scenario_nu(name: str, config: IteratedConfig | None = None) -> float | None:
-    """The fixed ``nu`` of a scenario name, or ``None`` for IWCV (``R3``,
-    ``R3-age``).
-
-    ``RWR``, ``PG`` and ``PGPE`` learn from on-policy data only, where every
-    ``nu`` gives the same step; they report 0. ``RWR-best`` ignores the
-    importance weights (0). ``AIW`` takes ``config.nu``.
-    """
-    fixed = {
-        "NIW": 0.0,
-        "IW": 1.0,
-        "R3": None,
-        "RWR": 0.0,
-        "RWR-best": 0.0,
-        "R3-age": None,
-        "R3-basis": None,
-        "PG": 0.0,
-        "AIW-PG": None,
-        "PGPE": 0.0,
-        "IW-PGPE": 1.0,
-        "AIW-PGPE": None,
-    }
-    if name in fixed:
-        return fixed[name]
-    if name == "AIW":
-        return IteratedConfig.nu if config is None else config.nu
-    if name.startswith("nu="):
-        return float(name[3:])
-    raise ValueError(name)
-
-
-def _check_type(value: Any, hint: Any, path: str) -> Any:
-    """Coerce ``value`` to the type ``hint`` or raise ``TypeError``."""
+def coerce(value: Any, hint: Any, path: str) -> Any:
+    """``value`` coerced to the type ``hint`` (``int``, ``float``, ``bool``,
+    ``str``, ``tuple[X, ...]``, ``dict``, ``Any`` or a union of them), or
+    ``TypeError`` saying what it must be."""
     origin = typing.get_origin(hint)
     if hint is Any:
         return value
     if origin in (typing.Union, types.UnionType):
         for option in typing.get_args(hint):
             try:
-                return _check_type(value, option, path)
+                return coerce(value, option, path)
             except TypeError:
                 pass
         names = " or ".join(_type_name(o) for o in typing.get_args(hint))
@@ -283,8 +154,8 @@ def _check_type(value: Any, hint: Any, path: str) -> Any:
             value = [value]
         if not isinstance(value, list | tuple):
             raise TypeError(f"must be a list of {_type_name(item)}, got {shown(value)}")
-        return tuple(_check_type(v, item, path) for v in value)
-    if origin is dict:
+        return tuple(coerce(v, item, path) for v in value)
+    if origin is dict or hint is dict:
         if not isinstance(value, dict):
             raise TypeError(f"must be a mapping, got {shown(value)}")
         return dict(value)
@@ -330,40 +201,44 @@ def _type_name(hint: Any) -> str:
     return getattr(hint, "__name__", str(hint))
 
 
-def _validate(config: BaseConfig, source: str) -> None:
-    def fail(key, message):
-        raise ConfigError(source, key, message)
+def positive(config, key: str, fail) -> None:
+    """``fail`` unless ``config.key`` is positive, and still nonzero in float32,
+    where runs compute."""
+    value = getattr(config, key)
+    if not np.float32(value) > 0:
+        fail(key, f"must be positive (and nonzero in float32), got {value}")
 
-    def positive(key):  # and still positive in float32, where runs compute
-        value = getattr(config, key)
-        if not np.float32(value) > 0:
-            fail(key, f"must be positive (and nonzero in float32), got {value}")
 
+def _check_counts(config: BaseConfig, fail) -> None:
+    """The seed, the sizes and every integer: counts index int32 arrays."""
     if not 0 <= config.seed < 2**32:
         fail("seed", f"must lie in [0, 2**32), got {config.seed}")
-    for f in dataclasses.fields(config):  # counts index int32 arrays in a run
+    for f in dataclasses.fields(config):
         value = getattr(config, f.name)
         items = value if isinstance(value, tuple) else (value,)
         if f.name != "seed" and any(type(v) is int and v > INT32_MAX for v in items):
             fail(f.name, f"must be at most {INT32_MAX}, got {value}")
-    for key in ("trials", "steps", "eval_episodes") + (
-        ("iterations",) if isinstance(config, IteratedConfig) else ()
-    ):
+    for key in ("trials", "steps", "eval_episodes"):
         if getattr(config, key) < 1:
             fail(key, f"must be a positive integer, got {getattr(config, key)}")
     if not config.episodes or any(m < 1 for m in config.episodes):
         fail("episodes", f"must be positive integers, got {list(config.episodes)}")
+    if len(set(config.episodes)) != len(config.episodes):
+        fail("episodes", f"values repeat: {list(config.episodes)}")
     if config.folds < 2:
         fail("folds", f"K must be at least 2, got {config.folds}")
     for m in config.episodes:
         if m % config.folds:
             fail("episodes", f"M = {m} is not divisible by K = {config.folds} folds")
+
+
+def _check_estimators(config: BaseConfig, fail) -> None:
+    """The IWCV grid and normaliser, the returns' transform, ``gamma`` and
+    the floor on ``sigma``."""
     if not config.nu_grid or any(not 0.0 <= nu <= 1.0 for nu in config.nu_grid):
         fail("nu_grid", f"every nu must lie in [0, 1], got {list(config.nu_grid)}")
     if list(config.nu_grid) != sorted(set(config.nu_grid)):
         fail("nu_grid", f"must increase, without repeats, got {list(config.nu_grid)}")
-    if len(set(config.episodes)) != len(config.episodes):
-        fail("episodes", f"values repeat: {list(config.episodes)}")
     if config.normalizer not in NORMALIZERS:
         fail(
             "normalizer",
@@ -377,21 +252,22 @@ def _validate(config: BaseConfig, source: str) -> None:
         )
     if not 0.0 < config.gamma <= 1.0:
         fail("gamma", f"must lie in (0, 1], got {config.gamma}")
-    positive("sigma_floor")
-    if isinstance(config.devices, str) and config.devices != "auto":
-        fail("devices", f"must be 'auto' or a positive integer, got {config.devices!r}")
-    if isinstance(config.devices, int) and config.devices < 1:
-        fail("devices", f"must be 'auto' or a positive integer, got {config.devices}")
-    if isinstance(config.devices, int) and config.devices > config.trials:
+    positive(config, "sigma_floor", fail)
+
+
+def _check_run(config: BaseConfig, fail) -> None:
+    """The devices, the experiment's name, the task's and the sweep's form."""
+    devices = config.devices
+    if (isinstance(devices, str) and devices != "auto") or (
+        isinstance(devices, int) and devices < 1
+    ):
+        fail("devices", f"must be 'auto' or a positive integer, got {devices!r}")
+    if isinstance(devices, int) and devices > config.trials:
         fail(
             "devices",
-            f"{config.devices} devices for {config.trials} trials: at most one "
+            f"{devices} devices for {config.trials} trials: at most one "
             "device per trial (the others would only compute padding)",
         )
-    if isinstance(config, OneStepConfig):
-        positive("target_sigma")
-        if config.perturbation < 0:
-            fail("perturbation", f"must be non-negative, got {config.perturbation}")
     experiment = config.experiment  # runs/<experiment>/ and every PNG's name
     if (
         experiment in ("", ".", "..")
@@ -410,205 +286,19 @@ def _validate(config: BaseConfig, source: str) -> None:
         fail("sweep_mode", f"must be grid or zip, got {config.sweep_mode!r}")
     if config.max_sweep_points < 1:
         fail("max_sweep_points", f"must be positive, got {config.max_sweep_points}")
-    if isinstance(config, IteratedConfig):
-        if not config.scenarios:
-            fail("scenarios", "must name at least one scenario")
-        for name in config.scenarios:
-            try:
-                nu = scenario_nu(name)
-            except ValueError:
-                fail(
-                    "scenarios",
-                    f"unknown scenario {name!r}: use "
-                    f"{', '.join(FIXED_SCENARIOS)} or nu=<value>",
-                )
-            if nu is not None and not 0.0 <= nu <= 1.0:
-                fail("scenarios", f"{name}: nu must lie in [0, 1]")
-        if len(set(config.scenarios)) != len(config.scenarios):
-            fail("scenarios", f"names repeat: {list(config.scenarios)}")
-        if len(config.init_k) != 2 or config.init_k[0] > config.init_k[1]:
-            fail(
-                "init_k",
-                f"must be [low, high] with low <= high, got {list(config.init_k)}",
-            )
-        positive("init_sigma")
-        if not 0.0 <= config.nu <= 1.0:
-            fail("nu", f"must lie in [0, 1], got {config.nu}")
-        capacity = config.iterations * min(config.episodes)
-        if config.best_n < 1 or (
-            "RWR-best" in config.scenarios and config.best_n > capacity
-        ):
-            fail(
-                "best_n",
-                f"must lie in [1, iterations * M = {capacity}] (the buffer's "
-                f"capacity), got {config.best_n}",
-            )
-        if not config.age_decay_grid or any(
-            not 0.0 < rho <= 1.0 for rho in config.age_decay_grid
-        ):
-            fail(
-                "age_decay_grid",
-                f"every rho must lie in (0, 1], got {list(config.age_decay_grid)}",
-            )
-        if config.chunk < 0:
-            fail("chunk", f"must be 0 or a positive integer, got {config.chunk}")
-        _validate_optimizer(config.optimizer, fail)
-        _validate_feature_maps(config, fail, config_dir(source))
 
 
-def _validate_optimizer(optimizer: dict, fail) -> None:
-    """``optimizer`` names an optax optimiser with a ``learning_rate`` and
-    gives it a positive, finite one."""
-    unknown = [key for key in optimizer if key not in OPTIMIZER_KEYS]
-    if unknown:
-        fail(
-            f"optimizer.{unknown[0]}",
-            f"unknown key (known: {', '.join(OPTIMIZER_KEYS)})",
-        )
-    name = optimizer.get("name", DEFAULT_OPTIMIZER["name"])
-    # The default is known to be one; checking it would import optax into
-    # every run, though only gradient learners use an optimiser.
-    if name != DEFAULT_OPTIMIZER["name"]:
-        problem = optimizer_problem(name) if isinstance(name, str) else NOT_AN_OPTIMIZER
-        if problem is not None:
-            fail(
-                "optimizer.name",
-                f"{shown(name)} {problem} (e.g. adam, sgd, adamw, rmsprop)",
-            )
-    rate = optimizer.get("learning_rate", DEFAULT_OPTIMIZER["learning_rate"])
-    try:
-        rate = _check_type(rate, float, "optimizer.learning_rate")
-    except TypeError as error:
-        fail("optimizer.learning_rate", str(error))
-    if not np.float32(rate) > 0:
-        fail(
-            "optimizer.learning_rate",
-            f"must be positive (and nonzero in float32), got {rate}",
-        )
+def validate(kind, config: BaseConfig, source: str) -> None:
+    """Check ``config``'s values: the shared keys here, then the kind's own
+    (``kind.validate``). Raises :class:`ConfigError` naming the first bad key."""
 
+    def fail(key, message):
+        raise ConfigError(source, key, message)
 
-def optimizer_factory(name: str):
-    """The optax factory called ``name`` if the gradient learners can drive it
-    (:func:`optimizer_problem`), else ``None`` (``optax.adam``, ``optax.sgd``,
-    ...)."""
-    if optimizer_problem(name) is not None:
-        return None
-    import optax
-
-    with warnings.catch_warnings():  # a deprecated alias warns when looked up
-        warnings.simplefilter("ignore")
-        return getattr(optax, name)
-
-
-NOT_AN_OPTIMIZER = "is not an optax optimiser taking a learning_rate"
-#: The parameters an optimiser is tried on: PG's, a vector of gains and a
-#: scalar log-scale (PGPE's are two vectors).
-_PROBE_PARAMETERS = {"k": (2,), "log_sigma": ()}
-
-
-@functools.cache
-def optimizer_problem(name: str) -> str | None:
-    """Why the gradient learners cannot drive the optax optimiser ``name``
-    (the end of a sentence that starts with the name), or ``None`` if they
-    can.
-
-    They build it as ``optax.inject_hyperparams(factory)(learning_rate=rate)``
-    with a traced rate (:func:`r3jax.learn.gradient.transformation`), ``init``
-    it on their parameters and call ``update(gradient, state, params)``, with
-    nothing more, inside ``jit``, carrying the state through ``lax.scan``. So
-    the factory must take a ``learning_rate`` and need nothing else, and on
-    parameters shaped like PG's (a vector and a scalar) one ``update`` must
-    return updates shaped as the parameters and a state with the structure,
-    shapes and dtypes of ``init``'s. That is what is tried, once per name,
-    under :func:`jax.eval_shape`, which compiles nothing and does not start
-    JAX's backend: an optimiser that needs more (``lbfgs``'s value and value
-    function, ``dpsgd``'s clipping settings and per-example gradients) fails
-    here, whatever its name.
-    """
-    import inspect
-
-    import jax
-    import jax.numpy as jnp
-    import optax
-
-    from r3jax._importing import described
-    from r3jax.learn.gradient import transformation
-
-    with warnings.catch_warnings():  # a deprecated alias warns when looked up
-        warnings.simplefilter("ignore")
-        public = name.isidentifier() and not name.startswith("_")
-        factory = getattr(optax, name, None) if public else None
-    try:
-        parameters = inspect.signature(factory).parameters if callable(factory) else {}
-    except (TypeError, ValueError):
-        parameters = {}
-    if "learning_rate" not in parameters:
-        return NOT_AN_OPTIMIZER
-    stage = ["init(params)"]  # what the learners' call was doing when it failed
-
-    def one_step(learning_rate):
-        tx = transformation(factory, learning_rate)
-        params = {key: jnp.zeros(shape) for key, shape in _PROBE_PARAMETERS.items()}
-        state = tx.init(params)
-        stage[0] = "update(updates, state, params)"
-        updates, new_state = tx.update(params, state, params)
-        return params, updates, state, new_state
-
-    try:
-        with warnings.catch_warnings():  # the run itself warns, if it must
-            warnings.simplefilter("ignore")
-            rate = jax.ShapeDtypeStruct((), jnp.float32)
-            params, updates, state, new_state = jax.eval_shape(one_step, rate)
-    except Exception as error:  # noqa: BLE001  (whatever it raises, it cannot run)
-        return f"cannot be driven by the gradient learners: {stage[0]} raised " + (
-            described(error)
-        )
-
-    def layout(tree, dtypes=True):
-        leaves = [(x.shape, x.dtype if dtypes else None) for x in jax.tree.leaves(tree)]
-        return jax.tree.structure(tree), leaves
-
-    if layout(updates, dtypes=False) != layout(params, dtypes=False):
-        return (
-            "cannot be driven by the gradient learners: its update returns "
-            "updates not shaped as the parameters"
-        )
-    if layout(new_state) != layout(state):
-        return (
-            "cannot be driven by the gradient learners: its update changes the "
-            "structure, shapes or dtypes of its state, which lax.scan carries"
-        )
-    return None
-
-
-def optimizer_settings(config: "IteratedConfig") -> tuple[str, float]:
-    """``(name, learning_rate)`` of ``config.optimizer``, defaults filled in."""
-    merged = {**DEFAULT_OPTIMIZER, **config.optimizer}
-    return merged["name"], float(merged["learning_rate"])
-
-
-def _validate_feature_maps(config: "IteratedConfig", fail, directory: Path) -> None:
-    """R3-basis's candidates: at least one, no repeats, each a registered
-    name or a well-formed ``package.module:name``, whether R3-basis runs or
-    not. The user's modules are imported only when it runs: a config may
-    keep its maps while ``--set scenarios=...`` leaves R3-basis out, and
-    importing code that the run never calls would only run its side effects
-    (and fail on its errors)."""
-    from r3jax.core import features
-
-    maps = config.feature_maps
-    if not maps:
-        fail("feature_maps", "must name at least one feature map")
-    if len(set(maps)) != len(maps):
-        fail("feature_maps", f"names repeat: {list(maps)}")
-    for name in maps:
-        try:
-            if "R3-basis" in config.scenarios:
-                features.make(name, directory)
-            else:
-                features.check_name(name)
-        except ValueError as error:
-            fail("feature_maps", str(error))
+    _check_counts(config, fail)
+    _check_estimators(config, fail)
+    _check_run(config, fail)
+    kind.validate(config, fail, config_dir(source))
 
 
 def config_dir(source: str) -> Path:
@@ -618,23 +308,26 @@ def config_dir(source: str) -> Path:
     return Path(source).parent
 
 
-def config_class(raw: dict, source: str) -> type[BaseConfig]:
-    """The config class of a raw mapping's ``kind``."""
-    kind = raw.get("kind")
-    if kind is None:
-        raise ConfigError(source, "kind", f"is required: one of {', '.join(KINDS)}")
-    if not isinstance(kind, str) or kind not in CONFIG_CLASSES:
-        raise ConfigError(
-            source, "kind", f"unknown kind {kind!r}: one of {', '.join(KINDS)}"
-        )
-    return CONFIG_CLASSES[kind]
+def kind_of(raw: dict, source: str):
+    """The kind (:mod:`r3jax.runner.kind`) a raw mapping's ``kind`` names."""
+    from r3jax.runner import kind as kinds
+
+    name = raw.get("kind")
+    if name is None:
+        known = ", ".join(kinds.BUILTIN)
+        raise ConfigError(source, "kind", f"is required: one of {known}")
+    try:
+        return kinds.lookup(name, config_dir(source))
+    except ValueError as error:  # ContractError too: one line naming the path
+        raise ConfigError(source, "kind", str(error)) from None
 
 
 def from_mapping(raw: Any, source: str = "<config>") -> BaseConfig:
     """Build and validate a config from a parsed YAML mapping."""
     if not isinstance(raw, dict):
         raise ConfigError(source, None, "the file must hold a YAML mapping of keys")
-    cls = config_class(raw, source)
+    kind = kind_of(raw, source)
+    cls = kind.config_class(raw, source)
     hints = typing.get_type_hints(cls)
     known = {f.name for f in dataclasses.fields(cls)}
     values = {"experiment": Path(source).stem or "experiment"}
@@ -649,16 +342,23 @@ def from_mapping(raw: Any, source: str = "<config>") -> BaseConfig:
                 "overrides go under task_params",
             )
         try:
-            values[key] = _check_type(value, hints[key], key)
+            values[key] = coerce(value, hints[key], key)
         except TypeError as error:
             raise ConfigError(source, key, str(error)) from None
     config = cls(**values)
-    _validate(config, source)
+    validate(kind, config, source)
     return config
 
 
-#: The keys whose values are mappings, reachable by dotted ``--set`` keys.
-MAPPING_KEYS = ("task_params", "sweep", "optimizer")
+def mapping_keys(cls: type) -> tuple[str, ...]:
+    """The keys of ``cls`` whose values are mappings (``task_params``,
+    ``sweep``, ``optimizer``, ...), which dotted ``--set`` keys reach into."""
+    hints = typing.get_type_hints(cls)
+    return tuple(
+        f.name
+        for f in dataclasses.fields(cls)
+        if hints[f.name] is dict or typing.get_origin(hints[f.name]) is dict
+    )
 
 
 def load(path: str | Path, overrides: tuple[str, ...] = ()) -> BaseConfig:
@@ -708,17 +408,19 @@ def with_overrides(raw: dict, overrides: tuple[str, ...], source: str) -> dict:
                 source, key, f"--set value {text_value!r} is not valid YAML"
             ) from None
         head, sep_sub, sub = key.partition(".")
-        kind = raw.get("kind")
-        # A tuple, not the dict: the value may be unhashable (a list).
-        cls = CONFIG_CLASSES[kind] if kind in KINDS else BaseConfig
+        if head == "kind":
+            raw[head] = value
+            continue
+        cls = kind_of(raw, source).config_class(raw, source)
         if head not in {f.name for f in dataclasses.fields(cls)}:
             raise ConfigError(source, key, "--set names no key of this config")
         if sep_sub:
-            if head not in MAPPING_KEYS:
+            mappings = mapping_keys(cls)
+            if head not in mappings:
                 raise ConfigError(
                     source,
                     key,
-                    f"--set: only {', '.join(MAPPING_KEYS)} have sub-keys",
+                    f"--set: only {', '.join(mappings)} have sub-keys",
                 )
             if not sub:
                 raise ConfigError(source, key, f"--set: no key after '{head}.'")

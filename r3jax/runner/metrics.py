@@ -24,7 +24,7 @@ sweep ``M5/p0/R3/J``; step: the iteration). The file starts with the rows
 of the cells a resumed run skips, and at the end it is rewritten atomically
 from the run's arrays in the canonical order (point, ``M``, scenario,
 iteration; that of ``curves.csv``), so a finished run's file is complete and
-the same whether or not it was resumed. A kind without ``metric_rows``
+the same whether or not it was resumed. A kind whose ``metric_rows`` is ``None``
 (``one_step``, which has no iterations) writes no ``metrics.jsonl`` and
 refuses ``--tensorboard``.
 """
@@ -35,7 +35,7 @@ import threading
 from pathlib import Path
 
 from r3jax.runner.config import ConfigError
-from r3jax.runner.experiments import cell_name
+from r3jax.runner.kind import cell_name
 from r3jax.runner.store import RunDirectoryError, check_run_path
 from r3jax.runner.summary import point_arrays, strict_json
 
@@ -47,7 +47,7 @@ SCALARS = ("J", "J_se", "nu", "sigma", "ess")
 TENSORBOARD_EXTRA = "pip install 'r3jax[tensorboard]'"
 
 
-def check_tensorboard(directory: str | None, config, source: str) -> None:
+def check_tensorboard(kind, directory: str | None, config, source: str) -> None:
     """Refuse, before anything is written, a ``--tensorboard DIR`` that cannot
     be served: tensorboardX missing, a kind without learning curves, or a
     ``DIR`` that cannot become a directory.
@@ -68,7 +68,7 @@ def check_tensorboard(directory: str | None, config, source: str) -> None:
             f"needs tensorboardX, which cannot be imported ({error}): "
             f"{TENSORBOARD_EXTRA}",
         ) from None
-    if not hasattr(_kind(config), "metric_rows"):
+    if kind.metric_rows is None:
         raise ConfigError(
             source,
             "kind",
@@ -76,13 +76,6 @@ def check_tensorboard(directory: str | None, config, source: str) -> None:
             "write (no iterations)",
         )
     check_run_path(Path(directory), option="--tensorboard")
-
-
-def _kind(config):
-    """The config's kind module, imported late: the kinds import this module."""
-    from r3jax.runner.kinds import kind_of
-
-    return kind_of(config)
 
 
 def json_lines(rows: list[dict]) -> bytes:
@@ -93,10 +86,9 @@ def json_lines(rows: list[dict]) -> bytes:
     ).encode()
 
 
-def run_rows(config, cells: dict, points: list) -> list[dict]:
+def run_rows(kind, config, cells: dict, points: list) -> list[dict]:
     """The rows of every cell in ``cells`` (all, or those finished so far), in
     the canonical order: point, ``M``, scenario, iteration."""
-    kind = _kind(config)
     swept = bool(config.sweep)
     rows = []
     for i, point in enumerate(points):
@@ -123,6 +115,7 @@ class Progress:
     def __init__(
         self,
         say,
+        kind,
         config,
         points: list,
         directory=None,
@@ -130,15 +123,14 @@ class Progress:
         finished: dict | None = None,
     ):
         self.say = say
-        self.config, self.points = config, points
-        learns = hasattr(_kind(config), "metric_rows")
-        self.directory = directory if learns else None
+        self.kind, self.config, self.points = kind, config, points
+        self.directory = directory if kind.metric_rows is not None else None
         self._swept = bool(config.sweep)
         self._lock = threading.Lock()
         self._writer = None
         if self.directory is None:
             return
-        rows = run_rows(config, finished or {}, points)
+        rows = run_rows(kind, config, finished or {}, points)
         self.directory.write_file(METRICS_NAME, json_lines(rows))
         if tensorboard is not None:
             from tensorboardX import SummaryWriter
@@ -178,7 +170,7 @@ class Progress:
     def finish(self, cells: dict) -> None:
         """Rewrite ``metrics.jsonl`` atomically from every cell's arrays."""
         if self.directory is not None:
-            rows = run_rows(self.config, cells, self.points)
+            rows = run_rows(self.kind, self.config, cells, self.points)
             with self._lock:
                 self.directory.write_file(METRICS_NAME, json_lines(rows))
 

@@ -44,29 +44,6 @@ import numpy as np
 from r3jax.runner import drawing
 from r3jax.runner.store import atomic_write
 
-STYLE = {
-    "NIW": dict(color="tab:blue", marker="o", label=r"$\nu=0$ (NIW)"),
-    "IW": dict(color="tab:red", marker="s", label=r"$\nu=1$ (IW)"),
-    "R3": dict(color="tab:green", marker="^", label=r"$\nu$ by IWCV (R$^3$)"),
-    "RWR": dict(color="tab:gray", marker="x", label="RWR (no reuse)"),
-    "AIW": dict(color="tab:purple", marker="d", label=r"AIW (fixed $\nu$)"),
-    "RWR-best": dict(color="tab:brown", marker="v", label="RWR-best (n best episodes)"),
-    "R3-age": dict(
-        color="tab:olive",
-        marker=">",
-        label=r"$\nu_l=\nu_0\rho^{L-1-l}$ by IWCV (R$^3$-age)",
-    ),
-    "AIW+IWCV": dict(color="tab:green", marker="^", label=r"AIW+IWCV"),
-    "R3-basis": dict(
-        color="tab:cyan", marker="<", label=r"basis and $\nu$ by IWCV (R$^3$-basis)"
-    ),
-    "PG": dict(color="tab:pink", marker="+", linestyle="--", label="PG (no reuse)"),
-    "AIW-PG": dict(color="tab:pink", marker="P", label=r"AIW-PG ($\nu$ by IWCV)"),
-    "PGPE": dict(color="black", marker="1", linestyle="--", label="PGPE (no reuse)"),
-    "IW-PGPE": dict(color="dimgray", marker="2", label=r"IW-PGPE ($\nu=1$)"),
-    "AIW-PGPE": dict(color="black", marker="*", label=r"AIW-PGPE ($\nu$ by IWCV)"),
-}
-
 
 class Curve(NamedTuple):
     x: Any
@@ -120,17 +97,15 @@ def sweep_layout(config, summary: dict) -> Layout:
     return Layout(math.ceil(len(points) / cols), cols, None, None)
 
 
-def figures(config, summary: dict) -> list[tuple[str, dict]]:
-    """Every PNG of a run: its file name and its figure
+def figures(kind, config, summary: dict) -> list[tuple[str, dict]]:
+    """Every PNG of a run of ``kind``: its file name and its figure
     (:mod:`r3jax.runner.drawing`'s plain-data description)."""
-    from r3jax.runner.kinds import KINDS
     from r3jax.runner.summary import per_point_summaries
     from r3jax.runner.sweep import display_key, point_label
 
-    kind = KINDS[summary["kind"]]
     experiment, trials = summary["experiment"], summary["trials"]
     heading = f"{experiment} ({summary['task']})"
-    summaries = per_point_summaries(summary)
+    summaries = per_point_summaries(kind, summary)
     per_point = [kind.panels(config, s, trials) for s in summaries]
     out = []
     points = summary["points"]

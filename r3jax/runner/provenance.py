@@ -28,6 +28,7 @@ import json
 import site
 import sys
 import sysconfig
+import types
 from collections.abc import Iterable
 from functools import cache
 from importlib import metadata, resources
@@ -252,10 +253,13 @@ def changed_files(before: dict[str, str], after: dict[str, str]) -> list[str]:
 
 def defining_modules(*objects) -> tuple[str, ...]:
     """The names of the modules that define ``objects`` (for an instance, its
-    class's module; for a ``functools.partial``, its function's): what
-    :func:`code_identity` starts from."""
+    class's module; for a ``functools.partial``, its function's; a module
+    names itself): what :func:`code_identity` starts from."""
     names = []
     for obj in objects:
+        if isinstance(obj, types.ModuleType):
+            names.append(obj.__name__)
+            continue
         while isinstance(obj, functools.partial):
             obj = obj.func
         owner = obj if isinstance(obj, type) or callable(obj) else type(obj)

@@ -38,6 +38,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from r3jax.runner.kind import cell_name
+
 
 def mean_and_se(values: np.ndarray, axis: int = 0) -> tuple[list, list]:
     """Mean and standard error over ``axis`` (the trials), as lists.
@@ -74,11 +76,8 @@ def _stack(per_point: list) -> Any:
     return list(per_point)
 
 
-def summarise(config, task, cells: dict, points: list) -> dict:
-    """The summary dictionary of a finished run."""
-    from r3jax.runner.kinds import kind_of
-
-    kind = kind_of(config)
+def summarise(kind, config, task, cells: dict, points: list) -> dict:
+    """The summary dictionary of a finished run of ``kind``."""
     swept = bool(config.sweep)
     per_point = []
     for i, p in enumerate(points):
@@ -86,7 +85,7 @@ def summarise(config, task, cells: dict, points: list) -> dict:
         per_point.append(
             {
                 **kind.summarise_point(p.config, arrays, task),
-                "clamped_fraction": clamped_fraction(config, arrays),
+                "clamped_fraction": clamped_fraction(kind, config, arrays),
             }
         )
     summary: dict[str, Any] = {
@@ -99,11 +98,11 @@ def summarise(config, task, cells: dict, points: list) -> dict:
     if swept:
         from r3jax.runner.sweep import axis_labels
 
-        summary["sweep_axes"] = axis_labels(config)
+        summary["sweep_axes"] = axis_labels(kind, config)
     summary.update(_stack(per_point) if swept else per_point[0])
     if swept:
         summary.update(kind.sweep_summary(config, per_point))
-    summary["non_finite"] = non_finite(config, task, cells, points)
+    summary["non_finite"] = non_finite(kind, config, task, cells, points)
     return summary
 
 
@@ -111,17 +110,14 @@ def summarise(config, task, cells: dict, points: list) -> dict:
 RUN_KEYS = ("non_finite", "r3jax_version", "code_digest")
 
 
-def clamped_fraction(config, cells_point: dict) -> dict:
+def clamped_fraction(kind, config, cells_point: dict) -> dict:
     """One point's ``clamped_fraction`` (module doc): the mean of each cell's
     ``clamped`` array (the share of each dataset's returns that Eq. (9)
     clamped) over every axis but the kind's ``scenario`` axis
     (``kind.CLAMPED_AXES``). A scenario that does not report it (NaN: a
     learner without EM weights) is left out, and so is a cell without the
     array."""
-    from r3jax.runner.experiments import cell_name
-    from r3jax.runner.kinds import kind_of
-
-    axes = kind_of(config).CLAMPED_AXES
+    axes = kind.CLAMPED_AXES
     out: dict[str, Any] = {}
     for m in config.episodes:
         shares = cells_point[cell_name(m)].get("clamped")
@@ -134,7 +130,9 @@ def clamped_fraction(config, cells_point: dict) -> dict:
         by_scenario = np.moveaxis(shares, axes.index("scenario"), 0)
         out[str(m)] = {
             name: float(values.mean())
-            for name, values in zip(config.scenarios, by_scenario, strict=True)
+            for name, values in zip(
+                kind.labels(config)["scenario"], by_scenario, strict=True
+            )
             if not np.isnan(values).all()
         }
     return out
@@ -157,7 +155,7 @@ class Watched(NamedTuple):
 RUN_AXES = ("scenario", "trial")
 
 
-def non_finite(config, task, cells: dict, points: list) -> list[dict]:
+def non_finite(kind, config, task, cells: dict, points: list) -> list[dict]:
     """``summary.json``'s ``non_finite``: a record per run and ``what`` whose
     returns or policy hold a NaN or an infinity.
 
@@ -169,12 +167,8 @@ def non_finite(config, task, cells: dict, points: list) -> list[dict]:
     not finite (where the arrays have one). Records come in the order of
     ``M``, point, scenario, trial and ``what``.
     """
-    from r3jax.runner.experiments import cell_name
-    from r3jax.runner.kinds import kind_of
-
-    kind = kind_of(config)
     swept = bool(config.sweep)
-    labels = {"scenario": list(getattr(config, "scenarios", ()))}
+    labels = kind.labels(config)
     iterations: dict[tuple, list[int]] = {}  # (M, point, run, what) -> firsts
     for m_index, m in enumerate(config.episodes):
         for point in range(len(points)):
@@ -276,7 +270,7 @@ def run_warnings(summary: dict) -> list[str]:
     return lines
 
 
-def per_point_summaries(summary: dict) -> list[dict]:
+def per_point_summaries(kind, summary: dict) -> list[dict]:
     """The summary of each point, un-stacked (a one-element list unswept)."""
     count = len(summary["points"])
     if not any(summary["points"]):
@@ -287,9 +281,6 @@ def per_point_summaries(summary: dict) -> list[dict]:
             return {key: pick(v, i) for key, v in value.items()}
         return value[i]
 
-    from r3jax.runner.kinds import KINDS
-
-    kind = KINDS[summary["kind"]]
     fixed = (
         set(kind.METADATA)
         | set(kind.SWEEP_KEYS)
@@ -313,31 +304,28 @@ def per_point_summaries(summary: dict) -> list[dict]:
     ]
 
 
-def table(summary: dict) -> str:
+def table(kind, summary: dict) -> str:
     """A plain-text table of the headline numbers: a row per point (and
     scenario, for iterated runs)."""
-    from r3jax.runner.kinds import KINDS
     from r3jax.runner.sweep import point_label
 
-    kind = KINDS[summary["kind"]]
     labels = [point_label(point) for point in summary["points"]]
     width = max(5, *map(len, labels))
     lines = [kind.TABLE_HEADER.format(point="point", width=width)]
-    for label, point_summary in zip(labels, per_point_summaries(summary), strict=True):
+    for label, point_summary in zip(
+        labels, per_point_summaries(kind, summary), strict=True
+    ):
         lines += kind.table_rows(point_summary, label.ljust(width))
     return "\n".join(lines)
 
 
-def curves_csv(config, cells: dict, points: list) -> str:
+def curves_csv(kind, config, cells: dict, points: list) -> str:
     """``curves.csv``: long format, one row per point, ``M``, scenario, trial
     and iteration (or ``nu``), with the swept keys as the first columns,
     each named as the config names it (:func:`r3jax.runner.sweep.display_key`:
     ``task_params.friction``, as the plots label it)."""
-    from r3jax.runner.experiments import cell_name
-    from r3jax.runner.kinds import kind_of
     from r3jax.runner.sweep import display_key
 
-    kind = kind_of(config)
     swept = bool(config.sweep)
     keys = list(points[0].values)
     blocks = []

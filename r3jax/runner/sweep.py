@@ -18,8 +18,9 @@ axis::
         task_params.init_high: [[0.5, 0.0], [1.0, 0.0], [2.0, 0.0]]
 
 A *point* is one ``{key: value}`` assignment. Every key must be a traced
-number of the config's kind (:data:`TRACED`, ``optimizer.learning_rate``
-among them) or a task parameter (``task_params.<name>``): those enter the
+number of the config's kind (``kind.traced_keys(config)``, a mapping's entry
+such as ``optimizer.learning_rate`` among them) or a task parameter
+(``task_params.<name>``): those enter the
 compiled program as array leaves, so the points of a cell are one more
 ``vmap`` axis of one program, beside trials and scenarios, and every point
 sees the same trial keys (common random numbers). Keys that fix shapes or
@@ -33,38 +34,15 @@ import math
 import typing
 from typing import Any
 
-from r3jax.runner.config import (
-    BaseConfig,
-    ConfigError,
-    IteratedConfig,
-    OneStepConfig,
-    _check_type,
-    _validate,
-    shown,
-)
+from r3jax.runner.config import BaseConfig, ConfigError, coerce, shown, validate
 
-#: The traced keys of each kind's config that a sweep may vary.
-TRACED = {
-    OneStepConfig: ("target_k", "target_sigma", "perturbation", "gamma", "sigma_floor"),
-    IteratedConfig: ("init_sigma", "init_k", "gamma", "sigma_floor", "nu", "best_n"),
-}
-#: Keys that change shapes or loop lengths: each value is its own program.
-SHAPE_KEYS = (
-    "episodes",
-    "steps",
-    "iterations",
-    "folds",
-    "trials",
-    "eval_episodes",
-    "nu_grid",
-    "age_decay_grid",
-)
+#: The shared keys that change shapes or loop lengths: each value is its own
+#: program (a kind's may too: any key it does not trace).
+SHAPE_KEYS = ("episodes", "steps", "folds", "trials", "eval_episodes", "nu_grid")
 TASK_PREFIX = "task_params."
-#: Traced entries of the ``optimizer`` mapping (kind iterated).
-OPTIMIZER_TRACED = ("optimizer.learning_rate",)
 
 
-def _check_key(config: BaseConfig, key: Any, source: str) -> None:
+def _check_key(kind, config: BaseConfig, key: Any, source: str) -> None:
     where = f"sweep.{key}"
     if not isinstance(key, str):
         raise ConfigError(source, "sweep", f"keys must be strings, got {key!r}")
@@ -72,10 +50,9 @@ def _check_key(config: BaseConfig, key: Any, source: str) -> None:
         if not key[len(TASK_PREFIX) :]:
             raise ConfigError(source, where, "names no task parameter")
         return
-    traced = TRACED[type(config)]
-    if isinstance(config, IteratedConfig):
-        traced += OPTIMIZER_TRACED
-    if key in SHAPE_KEYS:
+    traced = kind.traced_keys(config)
+    fields = {f.name for f in dataclasses.fields(config)}
+    if key in SHAPE_KEYS or (key in fields and key not in traced and key != "sweep"):
         other = " (episodes is the cell axis: list its values there)"
         raise ConfigError(
             source,
@@ -92,10 +69,10 @@ def _check_key(config: BaseConfig, key: Any, source: str) -> None:
         )
 
 
-def _value_list(config, key, values, source) -> list | tuple:
+def _value_list(kind, config, key, values, source) -> list | tuple:
     """One key's list of values, checked for its key and its form alone (a
     non-empty list); the values themselves are not looked at."""
-    _check_key(config, key, source)
+    _check_key(kind, config, key, source)
     where = f"sweep.{key}"
     if not isinstance(values, list | tuple):
         message = f"must be a list of values, got {shown(values)}"
@@ -105,13 +82,13 @@ def _value_list(config, key, values, source) -> list | tuple:
     return values
 
 
-def _column(config, key, values, hints, source) -> list:
+def _column(kind, config, key, values, hints, source) -> list:
     """One key's checked list of values."""
-    values = _value_list(config, key, values, source)
-    if key.startswith(TASK_PREFIX) or key in OPTIMIZER_TRACED:
+    values = _value_list(kind, config, key, values, source)
+    if "." in key:  # a task parameter, a mapping's entry
         return list(values)  # checked with the point's whole config
     try:
-        return [_check_type(v, hints[key], key) for v in values]
+        return [coerce(v, hints[key], key) for v in values]
     except TypeError as error:
         raise ConfigError(source, f"sweep.{key}", str(error)) from None
 
@@ -125,7 +102,7 @@ def _equal_lengths(lengths: dict[str, int], source: str, where: str) -> int:
     return next(iter(lengths.values()))
 
 
-def sweep_size(config: BaseConfig, source: str = "<config>") -> int:
+def sweep_size(kind, config: BaseConfig, source: str = "<config>") -> int:
     """The number of points of ``config.sweep`` (1 without a sweep), from the
     lengths of its lists alone: the product of the axes' lengths for ``grid``,
     their common length for ``zip`` (a group is one axis, its lists' common
@@ -148,13 +125,13 @@ def sweep_size(config: BaseConfig, source: str = "<config>") -> int:
             if not values:
                 raise ConfigError(source, f"sweep.{name}", "an empty group")
             group = {
-                key: len(_value_list(config, key, v, source))
+                key: len(_value_list(kind, config, key, v, source))
                 for key, v in values.items()
             }
             lengths[name] = _equal_lengths(group, source, f"sweep.{name}")
             keys += group
         else:
-            lengths[name] = len(_value_list(config, name, values, source))
+            lengths[name] = len(_value_list(kind, config, name, values, source))
             keys.append(name)
     if len(set(keys)) != len(keys):
         raise ConfigError(source, "sweep", f"a key appears twice: {keys}")
@@ -173,30 +150,33 @@ def sweep_size(config: BaseConfig, source: str = "<config>") -> int:
     return count
 
 
-def sweep_axes(config: BaseConfig, source: str = "<config>") -> list[tuple]:
+def sweep_axes(kind, config: BaseConfig, source: str = "<config>") -> list[tuple]:
     """The sweep's axes: ``[(name, [row {key: value}, ...]), ...]``.
 
     A plain key is an axis of its own; a group (a mapping of keys) is one axis
     whose rows zip its lists. In ``zip`` mode all axes are zipped in turn. The
     sweep's size is checked first (:func:`sweep_size`), before any value.
     """
-    sweep_size(config, source)
+    sweep_size(kind, config, source)
     hints = typing.get_type_hints(type(config))
     axes = []
     for name, values in config.sweep.items():
         if isinstance(values, dict):
             columns = {
-                key: _column(config, key, v, hints, source) for key, v in values.items()
+                key: _column(kind, config, key, v, hints, source)
+                for key, v in values.items()
             }
             rows = zip(*columns.values(), strict=True)
             axes.append((name, [dict(zip(columns, row, strict=True)) for row in rows]))
         else:
-            column = _column(config, name, values, hints, source)
+            column = _column(kind, config, name, values, hints, source)
             axes.append((name, [{name: v} for v in column]))
     return axes
 
 
-def sweep_points(config: BaseConfig, source: str = "<config>") -> tuple[dict, ...]:
+def sweep_points(
+    kind, config: BaseConfig, source: str = "<config>"
+) -> tuple[dict, ...]:
     """The points of ``config.sweep`` in sweep order; ``({},)`` without a sweep.
 
     ``grid`` is row-major over the axes (the last varies fastest). The number
@@ -213,18 +193,18 @@ def sweep_points(config: BaseConfig, source: str = "<config>") -> tuple[dict, ..
     """
     if not config.sweep:
         return ({},)
-    rows_per_axis = [rows for _, rows in sweep_axes(config, source)]
+    rows_per_axis = [rows for _, rows in sweep_axes(kind, config, source)]
     if config.sweep_mode == "zip":
         combos = zip(*rows_per_axis, strict=True)
     else:
         combos = itertools.product(*rows_per_axis)
     points = tuple({k: v for row in combo for k, v in row.items()} for combo in combos)
     for point in points:
-        point_config(config, point, source)
+        point_config(kind, config, point, source)
     return points
 
 
-def point_config(config: BaseConfig, point: dict, source: str = "<config>"):
+def point_config(kind, config: BaseConfig, point: dict, source: str = "<config>"):
     """The config of one sweep point: ``config`` with the point's values set.
 
     The result has no sweep of its own; it is validated like any config, with
@@ -235,16 +215,17 @@ def point_config(config: BaseConfig, point: dict, source: str = "<config>"):
     for key, value in point.items():
         if key.startswith(TASK_PREFIX):
             task_params[key[len(TASK_PREFIX) :]] = value
-        elif key in OPTIMIZER_TRACED:
-            name = key.partition(".")[2]
-            replaced["optimizer"] = {**config.optimizer, name: value}
+        elif "." in key:  # an entry of a mapping (optimizer.learning_rate)
+            head, _, name = key.partition(".")
+            mapping = replaced.get(head, getattr(config, head))
+            replaced[head] = {**mapping, name: value}
         else:
             replaced[key] = value
     resolved = dataclasses.replace(
         config, sweep={}, task_params=task_params, **replaced
     )
     try:
-        _validate(resolved, source)
+        validate(kind, resolved, source)
     except ConfigError as error:
         key = error.key if error.key in point else None
         if key is None:
@@ -255,7 +236,7 @@ def point_config(config: BaseConfig, point: dict, source: str = "<config>"):
     return resolved
 
 
-def axis_labels(config: BaseConfig) -> list[list]:
+def axis_labels(kind, config: BaseConfig) -> list[list]:
     """``[[axis name, [row label, ...]], ...]``: what a heat map's ticks say.
 
     A group's rows are labelled by the value of its last key, so list the key
@@ -263,7 +244,7 @@ def axis_labels(config: BaseConfig) -> list[list]:
     """
     return [
         [name, [_text(list(row.values())[-1]) for row in rows]]
-        for name, rows in sweep_axes(config)
+        for name, rows in sweep_axes(kind, config)
     ]
 
 

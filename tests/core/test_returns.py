@@ -18,7 +18,7 @@ from r3jax.core.returns import (
     update_em_weights,
 )
 from r3jax.learn.r3 import R3Config, hyperparams, make_train
-from r3jax.runner.experiments import stack
+from r3jax.runner.cells import stack
 from r3jax.tasks.plate import Plate
 from tests import reference
 from tests.conftest import random_problem
@@ -176,7 +176,6 @@ def shifted_runs():
         episodes=5,
         steps=8,
         eval_episodes=8,
-        nu_grid_size=6,
         return_transform="exp",
     )
     hp = stack(

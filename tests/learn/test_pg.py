@@ -11,7 +11,7 @@ import pytest
 from r3jax.core.iwcv import stratified_folds
 from r3jax.learn.pg import make_pg, pg_hyperparams, pg_improver, score_functions
 from r3jax.learn.r3 import R3Config
-from r3jax.runner.experiments import stack
+from r3jax.runner.cells import stack
 from r3jax.tasks.plate import Plate
 from tests import reference
 from tests.conftest import fixed_buffer

@@ -14,7 +14,7 @@ from r3jax.learn.gradient import squared_norms, variance_optimal_baseline
 from r3jax.learn.pg import pg_hyperparams
 from r3jax.learn.pgpe import explore, gain_log_density, make_pgpe, pgpe_improver
 from r3jax.learn.r3 import R3Config
-from r3jax.runner.experiments import stack
+from r3jax.runner.cells import stack
 from r3jax.tasks.plate import Plate
 from tests import reference
 from tests.conftest import fixed_gains_buffer

@@ -10,7 +10,7 @@ import pytest
 
 from r3jax.core.iwcv import stratified_folds
 from r3jax.learn.r3 import R3Config, best_episodes, hyperparams, make_r3, r3_improver
-from r3jax.runner.experiments import stack
+from r3jax.runner.cells import stack
 from r3jax.tasks.plate import Plate
 from tests import reference
 from tests.conftest import fixed_buffer
@@ -26,7 +26,6 @@ STEP = R3Config(
     episodes=5,
     folds=5,
     normalizer="pooled",
-    nu_grid_size=len(NU_GRID),
     age_decay_grid_size=len(AGE_GRID),
 )
 IMPROVE = r3_improver(STEP)

@@ -7,13 +7,11 @@ import pytest
 
 from r3jax.learn.loop import make_scenario_loop
 from r3jax.learn.r3 import R3Config, hyperparams, make_r3, r3_improver
-from r3jax.runner.experiments import stack
+from r3jax.runner.cells import stack
 from r3jax.tasks.plate import Plate
 
 TASK = Plate()
-CONFIG = R3Config(
-    task=TASK, iterations=3, episodes=5, steps=8, eval_episodes=6, nu_grid_size=4
-)
+CONFIG = R3Config(task=TASK, iterations=3, episodes=5, steps=8, eval_episodes=6)
 GRID = (0.0, 0.3, 0.6, 1.0)
 #: NIW, R^3 and IW: the scenario that chooses nu sits between two that fix it.
 SCENARIOS = [

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from r3jax._xla import _accelerator_plugin_installed
-from r3jax.runner import cli, experiments
+from r3jax.runner import cells, cli
+from r3jax.runner.kind import lookup
 from r3jax.tasks.plate import PlateState
 from tests.runner.test_config import _laughs
 from tests.runner.test_store import HOLDER
@@ -124,21 +125,22 @@ def test_interrupt_keeps_finished_cells_and_the_next_run_resumes(
     run, tmp_path, monkeypatch
 ):
     config, out = _config(tmp_path), tmp_path / "run"
-    real = experiments.run_cell
+    kind = lookup("iterated")
+    real = kind.run_cell
     calls = []
 
     def interrupted_after_first_cell(*args, **kwargs):
-        calls.append(args[3])
+        calls.append(args[2].episodes)
         if len(calls) == 2:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(experiments, "run_cell", interrupted_after_first_cell)
+    monkeypatch.setattr(kind, "run_cell", interrupted_after_first_cell)
     status, _, stderr = run(config, out, "--quiet")
     assert status == 130 and "rerun to resume" in stderr
     assert (out / "cells" / "M5.npz").exists()
     assert not (out / "summary.json").exists() and not (out / "arrays.npz").exists()
-    monkeypatch.setattr(experiments, "run_cell", real)
+    monkeypatch.setattr(kind, "run_cell", real)
     status, stdout, _ = run(config, out)
     assert status == 0 and "M5: already done" in stdout
     assert (out / "summary.json").exists()
@@ -847,8 +849,8 @@ def test_feature_maps_beside_their_config_are_found_and_hashed(elsewhere):
     load(config, ("scenarios=[R3, R3-basis]",))
     # ...and for the run's code identity whether it runs or not.
     loaded = load(config)
-    task, _ = experiments.make_task(loaded, str(config))
-    code = experiments.code_identity(loaded, task, str(config))
+    task, _ = cells.make_task(loaded, str(config))
+    code = cells.code_identity(lookup(loaded.kind), loaded, task, str(config))
     assert str(module.resolve()) in code.files
 
 

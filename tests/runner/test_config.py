@@ -6,15 +6,10 @@ from pathlib import Path
 
 import pytest
 
+from r3jax.learn.families.pg import DEFAULT_OPTIMIZER, optimizer_factory
 from r3jax.runner import safe_yaml
-from r3jax.runner.config import (
-    DEFAULT_OPTIMIZER,
-    ConfigError,
-    IteratedConfig,
-    load,
-    optimizer_factory,
-    to_mapping,
-)
+from r3jax.runner.config import ConfigError, load, to_mapping
+from r3jax.runner.kinds.iterated import IteratedConfig
 
 CONFIGS = sorted((Path(__file__).parents[2] / "configs").glob("*.yaml"))
 
@@ -266,9 +261,9 @@ def test_the_optimiser_check_agrees_with_pg_itself(name):
     import jax
     import optax
 
+    from r3jax.learn.families.pg import optimizer_problem
     from r3jax.learn.pg import make_pg, pg_hyperparams
     from r3jax.learn.r3 import R3Config
-    from r3jax.runner.config import optimizer_problem
     from r3jax.tasks.plate import Plate
 
     task = Plate()

@@ -3,23 +3,30 @@
 import numpy as np
 import pytest
 
+from r3jax.learn import family
 from r3jax.learn.r3 import hyperparams
-from r3jax.runner import learners
-from r3jax.runner.config import FIXED_SCENARIOS, load
-from r3jax.runner.experiments import make_task
-from r3jax.runner.kinds.iterated import distinct_points, merge_scenarios
+from r3jax.runner.cells import make_task
+from r3jax.runner.config import load
+from r3jax.runner.kinds.iterated import IteratedConfig, csv_rows, merge_scenarios
+from r3jax.runner.kinds.iterated.program import distinct_points, grouped
 
 
-def test_every_scenario_has_a_family():
-    for name in FIXED_SCENARIOS + ("nu=0.3",):
-        assert name in learners.family_of(name).scenarios or name.startswith("nu=")
-    with pytest.raises(ValueError, match="unknown scenario"):
-        learners.family_of("PGPE-2")
+def test_every_scenario_has_one_family():
+    for name in family.known_names() + ("nu=0.3",):
+        found = [f for f in family.builtin() if f.scenario(name) is not None]
+        assert len(found) == 1, name
+    assert family.scenario_of("PGPE-2") is None
+    assert family.scenario_of("nu=x") is None
 
 
 def test_families_keep_the_config_order_within_and_across():
-    grouped = learners.families(("PGPE", "R3", "PG", "NIW", "AIW-PGPE", "nu=0.5"))
-    assert [(f.name, names) for f, names in grouped] == [
+    config = IteratedConfig(
+        kind="iterated",
+        scenarios=("PGPE", "R3", "PG", "NIW", "AIW-PGPE", "nu=0.5"),
+    )
+    assert [
+        (f.name, tuple(s.name for s in chosen)) for f, chosen in grouped(config)
+    ] == [
         ("pgpe", ("PGPE", "AIW-PGPE")),
         ("r3", ("R3", "NIW", "nu=0.5")),
         ("pg", ("PG",)),
@@ -35,8 +42,8 @@ def test_init_k_is_one_pair_in_the_config_and_in_python(tmp_path):
     config = load(path)
     task, _ = make_task(config)
     b = task.obs_dim  # the first (linear) map's columns
-    for family, names in learners.families(config.scenarios):
-        hp = family.hyperparams(config, task, task.default_params(), names[0])
+    for member, chosen in grouped(config):
+        hp = member.hyperparams(config, task, task.default_params(), chosen[0])
         for bound, value in zip(hp.init_k, config.init_k, strict=True):
             # A scalar bound for most; R3-basis's are 0 beyond the first map.
             bound = np.atleast_1d(np.asarray(bound, np.float64))
@@ -85,9 +92,6 @@ def test_merge_of_one_family_is_the_stack_itself():
 
 
 def test_csv_rows_keep_only_the_fields_the_run_reports():
-    from r3jax.runner.config import IteratedConfig
-    from r3jax.runner.kinds.iterated import csv_rows
-
     config = IteratedConfig(kind="iterated", scenarios=("R3-basis",))
     shape = (1, 2, 3, 1)  # [S, T, L, A]
     fields = ("expected_return", "sample_return", "nu", "sigma", "ess", "em_ess")

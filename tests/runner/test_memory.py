@@ -8,9 +8,10 @@ import jax.numpy as jnp
 import pytest
 
 from r3jax.runner import memory
-from r3jax.runner.cli import check_memory
+from r3jax.runner.cells import make_points, make_task
 from r3jax.runner.config import ConfigError, load
-from r3jax.runner.experiments import make_points, make_task
+from r3jax.runner.kind import lookup
+from r3jax.runner.memory import check_memory
 
 CONFIGS = sorted((Path(__file__).parents[2] / "configs").glob("*.yaml"))
 
@@ -35,9 +36,14 @@ def test_bad_sizes_are_refused(text):
 def test_shipped_configs_fit_easily(path):
     config = load(path)
     task, _ = make_task(config)
-    points = len(make_points(config, task))
+    points = len(make_points(lookup(config.kind), config, task))
     for m in config.episodes:
-        assert sum(memory.cell_bytes(config, task, points, m).values()) < 2**30
+        assert (
+            sum(
+                memory.cell_bytes(lookup(config.kind), config, task, points, m).values()
+            )
+            < 2**30
+        )
 
 
 def test_the_estimate_scales_with_trials_and_points(tmp_path):
@@ -45,10 +51,14 @@ def test_the_estimate_scales_with_trials_and_points(tmp_path):
     path.write_text("kind: iterated\n")
     config = load(path)
     task, _ = make_task(config)
-    one = sum(memory.cell_bytes(config, task, 1, 5).values())
-    assert sum(memory.cell_bytes(config, task, 4, 5).values()) == pytest.approx(4 * one)
+    one = sum(memory.cell_bytes(lookup(config.kind), config, task, 1, 5).values())
+    assert sum(
+        memory.cell_bytes(lookup(config.kind), config, task, 4, 5).values()
+    ) == pytest.approx(4 * one)
     bigger = load(path, ("trials=40",))
-    assert sum(memory.cell_bytes(bigger, task, 1, 5).values()) == pytest.approx(2 * one)
+    assert sum(
+        memory.cell_bytes(lookup(bigger.kind), bigger, task, 1, 5).values()
+    ) == pytest.approx(2 * one)
 
 
 @pytest.mark.parametrize("kind", ["iterated", "one_step"])
@@ -63,10 +73,10 @@ def test_folds_far_beyond_a_small_run_are_refused_naming_folds(tmp_path, kind):
     )
     config = load(path)
     task, _ = make_task(config)
-    parts = memory.cell_bytes(config, task, 1, 200000)
+    parts = memory.cell_bytes(lookup(config.kind), config, task, 1, 200000)
     assert max(parts, key=parts.get) == "folds" and parts["folds"] > 2 * 1.76e12
     with pytest.raises(ConfigError, match="reduce folds") as error:
-        check_memory(config, task, 1, str(path), "64G")
+        check_memory(lookup(config.kind), config, task, 1, str(path), "64G")
     assert error.value.key == "folds"
 
 
@@ -118,12 +128,15 @@ def test_r3_basis_counts_the_width_of_its_feature_maps(tmp_path):
     path.write_text(WIDE)
     basis = load(path, ("scenarios=[R3-basis]",))
     task, _ = make_task(basis)
-    parts = memory.cell_bytes(basis, task, 1, 5)
+    parts = memory.cell_bytes(lookup(basis.kind), basis, task, 1, 5)
     assert max(parts, key=parts.get) == "feature_maps"
     assert sum(parts.values()) > 8 * 2**30
     with pytest.raises(ConfigError, match="through feature_maps") as error:
-        check_memory(basis, task, 1, str(path), "8G")
+        check_memory(lookup(basis.kind), basis, task, 1, str(path), "8G")
     assert error.value.key == "feature_maps"
-    check_memory(load(path, ("scenarios=[R3]",)), task, 1, str(path), "8G")
+    only_r3 = load(path, ("scenarios=[R3]",))
+    check_memory(lookup(only_r3.kind), only_r3, task, 1, str(path), "8G")
     small = load(path, ("scenarios=[R3-basis]", "feature_maps=[linear]"))
-    assert memory.cell_bytes(small, task, 1, 5)["feature_maps"] < 2**20
+    assert (
+        memory.cell_bytes(lookup(small.kind), small, task, 1, 5)["feature_maps"] < 2**20
+    )

@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 
 from r3jax.runner import drawing, plots, summary, sweep
+from r3jax.runner.cells import make_points, make_task
 from r3jax.runner.config import load
-from r3jax.runner.experiments import make_points, make_task
+from r3jax.runner.kind import lookup
 
 ONE_STEP = "kind: one_step\nepisodes: [5]\nnu_grid: [0.0, 1.0]\n"
 ITERATED = "kind: iterated\nepisodes: [5]\niterations: 2\nscenarios: [NIW, R3]\n"
@@ -56,9 +57,9 @@ def _run(tmp_path, text):
     path.write_text(text + "trials: 7\n")
     config = load(path)
     task, _ = make_task(config)
-    points = make_points(config, task)
+    points = make_points(lookup(config.kind), config, task)
     cells = _cells(config, points)
-    result = summary.summarise(config, task, cells, points)
+    result = summary.summarise(lookup(config.kind), config, task, cells, points)
     result["trials"] = config.trials
     return config, points, cells, result
 
@@ -66,7 +67,7 @@ def _run(tmp_path, text):
 def _figures(tmp_path, text):
     """The config of ``text`` (7 trials) and the figures of a run of it."""
     config, _, _, result = _run(tmp_path, text)
-    return config, plots.figures(config, result)
+    return config, plots.figures(lookup(config.kind), config, result)
 
 
 def _png_size(data: bytes) -> tuple[int, int]:
@@ -141,7 +142,9 @@ def test_a_sweep_lays_its_panels_out_by_its_axes(tmp_path, text, rows, cols, mar
     config, points, _, result = _run(tmp_path, ONE_STEP + text)
     layout = plots.sweep_layout(config, result)
     assert (layout.rows, layout.cols) == (rows, cols)
-    figure = dict(plots.figures(config, result))["plots_true_return.png"]
+    figure = dict(plots.figures(lookup(config.kind), config, result))[
+        "plots_true_return.png"
+    ]
     assert (figure["rows"], figure["cols"]) == (rows, cols)
     titles = [ax["title"] for ax in figure["axes"]]
     if margins:
@@ -165,7 +168,7 @@ def test_a_swept_key_reads_the_same_in_the_plots_as_in_the_csv(tmp_path):
     text = "sweep: {task_params.friction: [0.4, 0.5], optimizer.learning_rate: "
     config, _, _, result = _run(tmp_path, ITERATED + text + "[0.01, 0.1]}\n")
     keys = ["task_params.friction", "optimizer.learning_rate"]
-    named = dict(plots.figures(config, result))
+    named = dict(plots.figures(lookup(config.kind), config, result))
     figure = named["plots_M5.png"]
     assert figure["row_labels"] == [
         "task_params.friction=0.4",
@@ -176,16 +179,22 @@ def test_a_swept_key_reads_the_same_in_the_plots_as_in_the_csv(tmp_path):
     assert [heat.get_ylabel(), heat.get_xlabel()] == keys
     best = named["plots_best_M5.png"]["axes"][0]["curves"]
     assert any("[task_params.friction=0.4" in c["style"]["label"] for c in best)
-    assert "task_params.friction=0.4" in summary.table(result)
+    assert "task_params.friction=0.4" in summary.table(lookup(config.kind), result)
 
 
 def test_the_csv_and_the_plots_name_a_key_by_one_function(tmp_path, monkeypatch):
     monkeypatch.setattr(sweep, "display_key", str.upper)
     text = ONE_STEP + "sweep: {task_params.friction: [0.4, 0.5]}\n"
     config, points, cells, result = _run(tmp_path, text)
-    header = next(csv.reader(io.StringIO(summary.curves_csv(config, cells, points))))
+    header = next(
+        csv.reader(
+            io.StringIO(summary.curves_csv(lookup(config.kind), config, cells, points))
+        )
+    )
     assert header[:3] == ["point", "TASK_PARAMS.FRICTION", "M"]
-    figure = dict(plots.figures(config, result))["plots_true_return.png"]
+    figure = dict(plots.figures(lookup(config.kind), config, result))[
+        "plots_true_return.png"
+    ]
     assert figure["axes"][0]["title"] == "TASK_PARAMS.FRICTION=0.4"
 
 

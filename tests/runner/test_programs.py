@@ -21,8 +21,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from r3jax.runner import cli, experiments, programs
+from r3jax.runner import cells, cli, program_keys, program_types, programs
 from r3jax.runner.config import load
+from r3jax.runner.kind import lookup
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -34,7 +35,7 @@ from pathlib import Path
 import r3jax
 r3jax.configure_cpu()
 import jax, jax.numpy as jnp
-from r3jax.runner import programs, provenance
+from r3jax.runner import program_files, program_keys, programs, provenance
 
 root, actions = Path(sys.argv[1]), sys.argv[2:]
 if "cold" in actions:
@@ -65,8 +66,8 @@ def failing(x, y):
     traced.append(1)
     raise ValueError("the user's own error")
 
-original_lower, machine = programs._lower_in, programs._machine()
-code = programs._code({})
+original_lower, machine = programs._lower_in, program_keys.machine()
+code = programs.ProgramStore(None).code({})
 def counting_lower(*a, **k):
     lowered.append(1)
     return original_lower(*a, **k)
@@ -87,8 +88,8 @@ def swap(directory, a, b):
 
 def rewritten(directory, name, kind, meta=None, payload=None):
     key = name.partition(".")[0]
-    record = programs._parse_record((directory / name).read_bytes(), kind, key)
-    data, _ = programs._record(
+    record = program_files.parse_record((directory / name).read_bytes(), kind, key)
+    data, _ = program_files.record(
         kind, key, record.meta if meta is None else meta,
         record.payload if payload is None else payload,
     )
@@ -142,11 +143,13 @@ def modes(directory):
 if "warm" in actions:  # a pristine copy, for the tampered stores
     shutil.copytree(store, root / "pristine", symlinks=True)
 for action in actions:
-    programs._machine, programs._code = lambda: machine, lambda identity: code
+    program_keys.machine = lambda: machine
+    programs.ProgramStore.code = lambda self, identity: code
     if action.startswith("edited,") or action == "edited":  # r3jax's sources
-        programs._code = lambda identity: code._replace(digest="edited")
+        edited = code._replace(digest="edited")
+        programs.ProgramStore.code = lambda self, identity: edited
     if action == "other machine":
-        programs._machine = lambda: {**machine, "processor": ["another one"]}
+        program_keys.machine = lambda: {**machine, "processor": ["another one"]}
     if action == "corrupt":
         (store / names(5)["executable"]).write_bytes(b"not an executable")
     directory, steps = store, 5
@@ -155,10 +158,10 @@ for action in actions:
         directory, steps = root / action.replace(" ", "-"), 6
         shutil.copytree(root / "pristine", directory, symlinks=True)
         tamper(action, directory)
-    programs.enable(directory)
     lowered.clear(), traced.clear(), events.clear()
     report = {}
-    with warnings.catch_warnings(record=True) as caught:
+    in_use = programs.using(programs.ProgramStore(directory))
+    with in_use, warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if action == "user error":
             try:
@@ -329,11 +332,67 @@ def test_a_refused_file_is_removed_and_recompiled_through_the_right_program(step
 
 @pytest.fixture
 def store(tmp_path):
-    """The store enabled under ``tmp_path`` for the test, then off again."""
-    before = programs._directory
-    programs.enable(tmp_path / "programs")
-    yield tmp_path / "programs"
-    programs.enable(before)
+    """A store under ``tmp_path``, in use for the test, then off again."""
+    with programs.using(programs.ProgramStore(tmp_path / "programs")) as store:
+        yield store
+    assert programs.in_use() is not store
+
+
+def test_a_store_is_in_use_for_its_block_alone(tmp_path):
+    """:func:`programs.using` restores the store in use before, on an error
+    too; outside every block the store is off."""
+    before = programs.in_use()
+    first = programs.ProgramStore(tmp_path / "first")
+    with pytest.raises(KeyError), programs.using(first):
+        assert programs.in_use() is first
+        with programs.using(programs.ProgramStore(None)) as off:
+            assert programs.in_use() is off
+        assert programs.in_use() is first
+        raise KeyError("a failing run")
+    assert programs.in_use() is before
+    assert before.directory is None
+
+
+def test_a_store_that_is_off_writes_nothing(tmp_path):
+    off = programs.ProgramStore(None)
+    lowered = off.lower(lambda x: x * 2, (jnp.ones(2),), {"test": "off"})
+    assert float(lowered.compile()(jnp.ones(2)).sum()) == 4.0
+    assert not off.storable((jnp.ones(2),)) and not list(tmp_path.iterdir())
+
+
+def test_a_refused_directory_warns_once_per_store(tmp_path):
+    """Once per run's store: a second store (the next run) warns again."""
+    directory = tmp_path / "programs"
+    directory.mkdir(mode=0o700)
+    directory.chmod(0o770)
+    args, identity = (jnp.ones(2),), {"test": "refused directory"}
+
+    def warned(store, times):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            for _ in range(times):
+                store.lower(lambda x: x + 1, args, identity)
+        return [str(w.message) for w in caught]
+
+    (message,) = warned(programs.ProgramStore(directory), 2)
+    assert "writable by other users" in message and "\n" not in message
+    assert len(warned(programs.ProgramStore(directory), 1)) == 1
+    assert not list(directory.iterdir())
+
+
+def test_each_store_hashes_the_run_code_afresh(user_code):
+    """A store keeps the code identities it hashed (a run's modules are
+    hashed once per run); a new store sees an edit made since."""
+    import taskmod  # noqa: F401  (the run's module, imported as a run would)
+
+    identity = {"modules": ["taskmod"]}
+    first = programs.ProgramStore(None)
+    before = first.code(identity)
+    user_code("taskgain", "GAIN = 2.0\n")
+    import taskmod  # noqa: F401, F811
+
+    assert first.code(identity) is before
+    assert programs.ProgramStore(None).code(identity).digest != before.digest
 
 
 def test_a_stored_executable_for_other_arguments_is_refused_at_load(store):
@@ -341,8 +400,8 @@ def test_a_stored_executable_for_other_arguments_is_refused_at_load(store):
     the call."""
     args = (jnp.ones(3), {"b": jnp.ones(2, jnp.int32)})
     executable = jax.jit(lambda x, y: x.sum() + y["b"].sum()).lower(*args).compile()
-    code, key = programs._code({}), "0" * 64
-    with programs._opened() as opened:
+    code, key = store.code({}), "0" * 64
+    with store.opened() as opened:
         programs._store_executable(opened, "e.executable", key, executable)
         loaded, _ = programs._load_executable(opened, "e.executable", key, args, code)
         assert loaded.in_tree == executable.in_tree
@@ -361,9 +420,10 @@ def test_pytree_structures_are_stored_as_data():
 
     fields = {name: 0 for name in Metrics._fields}
     tree = jax.tree.structure(((Metrics(**fields), [1, None]), {"a": 2, "b": ()}))
-    data = programs._tree_data(tree)
+    data = program_types.tree_data(tree)
     json.dumps(data)  # plain data
-    assert programs._tree_from_data(data, programs._code({})) == tree
+    code = programs.ProgramStore(None).code({})
+    assert program_types.tree_from_data(data, code) == tree
 
 
 def test_a_pickle_that_names_anything_but_jax_is_refused_unread():
@@ -382,8 +442,8 @@ def test_a_pickle_that_names_anything_but_jax_is_refused_unread():
         stack_global(b"jax._src.not_imported", b"f"),  # it would import it
     ]:
         with pytest.raises(programs.StoredFileError):
-            programs._check_pickle(payload)
-    programs._check_pickle(pickle.dumps(np.dtype("float32")))
+            program_types.check_pickle(payload)
+    program_types.check_pickle(pickle.dumps(np.dtype("float32")))
 
 
 def test_an_export_limitation_warns_and_lowers_without_the_store(store):
@@ -455,7 +515,7 @@ USER_MODULES = ("taskmod", "taskgain", "featmod", "featscale")
 def user_code(tmp_path, monkeypatch):
     """A directory with the user's modules, current and on ``sys.path``;
     ``edit(name, text)`` rewrites one as an edit between two processes
-    would be seen: the modules unloaded, and the code identities forgotten."""
+    would be seen: the modules unloaded (each store hashes the code anew)."""
     (tmp_path / "taskmod.py").write_text(TASK)
     (tmp_path / "featmod.py").write_text(FEATURES)
     (tmp_path / "taskgain.py").write_text("GAIN = 1.0\n")
@@ -467,7 +527,6 @@ def user_code(tmp_path, monkeypatch):
     def forget():
         for name in USER_MODULES:
             sys.modules.pop(name, None)
-        programs._code_of.cache_clear()
 
     def edit(name, text):
         (tmp_path / f"{name}.py").write_text(text)
@@ -491,10 +550,15 @@ def test_the_program_key_covers_what_the_task_and_feature_maps_import(user_code)
 
     def key():
         config = load(config_path)
-        task, _ = experiments.make_task(config)
-        identity = experiments.identity(config, task, 5, "train")
+        task, _ = cells.make_task(config)
+        kind = lookup(config.kind)
+        modules = cells.code_modules(kind, config, task)
+        identity = cells.Cell(5, [], None, None, None, modules).identity(
+            config, "train"
+        )
         assert {"taskmod", "featmod"} <= set(identity["modules"])
-        return programs._key(identity, args, None)
+        code = programs.ProgramStore(None).code(identity)
+        return program_keys.program_key(code, identity, args, None)
 
     first = key()
     user_code("taskgain", "GAIN = 1.0\n")  # the same text: the same key
@@ -513,7 +577,6 @@ def test_an_edited_imported_module_recompiles_through_the_runner(
     stored program's. It compiles a one-step cell twice (about ten seconds),
     the cheapest program of the runner; the test above covers the feature
     maps' imports at the key, without compiling."""
-    monkeypatch.setattr(programs, "_directory", programs._directory)
     Path("o.yaml").write_text(CONFIG.format(kind="one_step"))
     cache = str(tmp_path / "cache")
 

@@ -5,8 +5,9 @@ import time
 import numpy as np
 import pytest
 
+from r3jax.runner.cells import over_points, shared_across_points
 from r3jax.runner.config import ConfigError, from_mapping, load
-from r3jax.runner.experiments import over_points, shared_across_points
+from r3jax.runner.kind import lookup
 from r3jax.runner.sweep import point_config, sweep_points, sweep_size
 
 
@@ -22,12 +23,12 @@ def test_grid_is_cartesian_in_sweep_order(tmp_path):
         "kind: iterated\nsweep:\n  init_sigma: [0.1, 0.2]\n"
         "  task_params.init_high: [[1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]\n",
     )
-    points = sweep_points(config)
+    points = sweep_points(lookup(config.kind), config)
     assert len(points) == 6
     assert points[0] == {"init_sigma": 0.1, "task_params.init_high": [1.0, 0.0]}
     assert points[1]["task_params.init_high"] == [2.0, 0.0]
     assert points[3]["init_sigma"] == 0.2
-    resolved = point_config(config, points[5])
+    resolved = point_config(lookup(config.kind), config, points[5])
     assert resolved.init_sigma == 0.2 and resolved.sweep == {}
     assert resolved.task_params == {"init_high": [3.0, 0.0]}
 
@@ -38,14 +39,16 @@ def test_zip_pairs_the_lists(tmp_path):
         "kind: one_step\nsweep_mode: zip\nsweep:\n  perturbation: [0.1, 0.5]\n"
         "  target_sigma: [0.2, 0.3]\n",
     )
-    assert sweep_points(config) == (
+    assert sweep_points(lookup(config.kind), config) == (
         {"perturbation": 0.1, "target_sigma": 0.2},
         {"perturbation": 0.5, "target_sigma": 0.3},
     )
 
 
 def test_no_sweep_is_one_empty_point(tmp_path):
-    assert sweep_points(_load(tmp_path, "kind: iterated\n")) == ({},)
+    assert sweep_points(lookup("iterated"), _load(tmp_path, "kind: iterated\n")) == (
+        {},
+    )
 
 
 BAD = {
@@ -95,7 +98,7 @@ def test_bad_sweeps_name_file_and_key(tmp_path, case):
     text, message = BAD[case]
     config = _load(tmp_path, text)
     with pytest.raises(ConfigError) as error:
-        sweep_points(config, str(tmp_path / "sweep.yaml"))
+        sweep_points(lookup(config.kind), config, str(tmp_path / "sweep.yaml"))
     assert error.value.key.startswith("sweep")
     assert "sweep.yaml" in str(error.value) and message in str(error.value)
 
@@ -108,7 +111,7 @@ def test_a_group_zips_its_keys_into_one_grid_axis(tmp_path):
         "    task_params.init_high: [[1.0, 0.0], [2.0, 0.0]]\n"
         "  perturbation: [0.1, 0.2, 0.5]\n",
     )
-    points = sweep_points(config)
+    points = sweep_points(lookup(config.kind), config)
     assert len(points) == 6  # 2 widths x 3 perturbations, row-major
     assert points[0] == {
         "task_params.init_low": [-1.0, 0.0],
@@ -119,7 +122,7 @@ def test_a_group_zips_its_keys_into_one_grid_axis(tmp_path):
     assert points[4]["perturbation"] == 0.2
     from r3jax.runner.sweep import axis_labels
 
-    assert axis_labels(config) == [
+    assert axis_labels(lookup(config.kind), config) == [
         ["width", ["[1, 0]", "[2, 0]"]],
         ["perturbation", ["0.1", "0.2", "0.5"]],
     ]
@@ -132,7 +135,7 @@ def test_a_group_of_unequal_lists_is_refused(tmp_path):
         "    task_params.init_high: [[1.0, 0.0], [2.0, 0.0]]\n",
     )
     with pytest.raises(ConfigError, match="equal length") as error:
-        sweep_points(config, "x.yaml")
+        sweep_points(lookup(config.kind), config, "x.yaml")
     assert error.value.key == "sweep.width"
 
 
@@ -141,8 +144,8 @@ def test_best_n_sweeps_as_an_integer(tmp_path):
         tmp_path,
         "kind: iterated\nscenarios: [RWR-best]\nsweep: {best_n: [3, 10]}\n",
     )
-    assert sweep_points(config) == ({"best_n": 3}, {"best_n": 10})
-    assert point_config(config, {"best_n": 10}).best_n == 10
+    assert sweep_points(lookup(config.kind), config) == ({"best_n": 3}, {"best_n": 10})
+    assert point_config(lookup(config.kind), config, {"best_n": 10}).best_n == 10
 
 
 def test_leaves_a_sweep_leaves_alone_are_shared_across_points():
@@ -181,7 +184,7 @@ def test_a_million_points_are_refused_from_the_lengths_alone(monkeypatch):
     config = from_mapping({"kind": "iterated", "sweep": {"init_sigma": values}})
     start = time.perf_counter()
     with pytest.raises(ConfigError, match="1000000 points exceed") as error:
-        sweep_points(config, "big.yaml")
+        sweep_points(lookup(config.kind), config, "big.yaml")
     assert time.perf_counter() - start < 0.5
     assert error.value.key == "sweep"
 
@@ -201,7 +204,11 @@ def test_a_million_points_are_refused_from_the_lengths_alone(monkeypatch):
 )
 def test_the_size_is_the_product_or_the_common_length(sweep, mode, size):
     config = from_mapping({"kind": "iterated", "sweep": sweep, "sweep_mode": mode})
-    assert sweep_size(config) == size == len(sweep_points(config))
+    assert (
+        sweep_size(lookup(config.kind), config)
+        == size
+        == len(sweep_points(lookup(config.kind), config))
+    )
 
 
 def test_a_raised_limit_meets_the_memory_check_before_any_point(

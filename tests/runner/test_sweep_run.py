@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from r3jax.runner import cli
+from r3jax.runner.kind import lookup
 from r3jax.runner.summary import per_point_summaries
 from tests.conftest import assert_run_arrays_finite
 from tests.runner.test_cli import PNG_MAGIC, REPO
@@ -72,7 +73,7 @@ def test_a_sweep_adds_a_leading_point_axis(swept):
     for name in ("tiny_M5.png", "tiny_heat_final_r3_minus_niw_M5.png"):
         assert (out / name).read_bytes().startswith(PNG_MAGIC)
     # Un-stacking leaves the run's own fields whole (the table reads them so).
-    for point in per_point_summaries(summary):
+    for point in per_point_summaries(lookup(summary["kind"]), summary):
         assert point["code_digest"] == summary["code_digest"]
         assert point["non_finite"] == summary["non_finite"] == []
 

@@ -13,8 +13,9 @@ from r3jax.core.iwcv import iwcv_scores, stratified_folds
 from r3jax.learn import pg, pgpe
 from r3jax.learn.r3 import R3Config, check_hyperparams, hyperparams, make_train
 from r3jax.runner import cli
+from r3jax.runner.cells import make_points, make_task
 from r3jax.runner.config import from_mapping
-from r3jax.runner.experiments import make_points, make_task
+from r3jax.runner.kind import lookup
 from r3jax.tasks.plate import Plate
 from tests.conftest import random_problem
 
@@ -140,7 +141,7 @@ def test_a_user_task_without_validate_params_is_not_checked():
     }
     config = from_mapping(raw)
     task, _ = make_task(config)
-    (point,) = make_points(config, task)
+    (point,) = make_points(lookup(config.kind), config, task)
     assert float(point.task_params.half_length) == -1.0
 
 
@@ -173,7 +174,7 @@ def test_iwcv_scores_need_k_at_most_e():
         iwcv_scores(*args, K=5, normalizer="pooled")
 
 
-COUNTS = ("iterations", "episodes", "steps", "eval_episodes", "nu_grid_size")
+COUNTS = ("iterations", "episodes", "steps", "eval_episodes")
 
 
 @pytest.mark.parametrize("field", COUNTS + ("age_decay_grid_size", "folds", "iwcv"))
@@ -201,8 +202,12 @@ def test_r3_config_refuses_a_bool_or_float_as_a_count(field):
 def test_hyperparams_outside_their_domain_are_refused(values, message):
     with pytest.raises(ValueError, match=message):
         hyperparams(PLATE, **values)
-    with pytest.raises(ValueError, match=message):
-        pg.pg_hyperparams(PLATE, **values)
+    if "age_decay_grid" in values:  # R^3's own field, which PG lacks
+        with pytest.raises(TypeError, match="age_decay_grid"):
+            pg.pg_hyperparams(PLATE, **values)
+    else:
+        with pytest.raises(ValueError, match=message):
+            pg.pg_hyperparams(PLATE, **values)
 
 
 def test_learning_rate_must_be_positive():

@@ -19,6 +19,7 @@ import r3jax
 from r3jax.core import features
 from r3jax.learn import basis_hyperparams, family, make_scenario_loop, r3_improver
 from r3jax.learn.pg import pg_hyperparams
+from r3jax.learn.reps import reps_hyperparams
 from r3jax.runner import api, cells, cli, stages
 from r3jax.runner.config import ConfigError, from_mapping
 from r3jax.runner.kinds.iterated.config import scenarios
@@ -193,7 +194,7 @@ def test_the_trial_keys_are_the_runner_s():
 
 def _documented(name: str, config, task):
     """The hyper-parameters docs/extending.md gives scenario ``name``."""
-    rate = config.optimizer["learning_rate"]
+    rate, eps = config.optimizer["learning_rate"], config.reps_epsilon
     shared = dict(
         nu_grid=config.nu_grid,
         gamma=config.gamma,
@@ -231,6 +232,11 @@ def _documented(name: str, config, task):
         "AIW-PGPE": lambda: pg_hyperparams(
             task, select_nu=True, learning_rate=rate, **shared
         ),
+        "REPS": lambda: reps_hyperparams(task, reuse=False, epsilon=eps, **shared),
+        "IW-REPS": lambda: reps_hyperparams(task, nu=1.0, epsilon=eps, **shared),
+        "AIW-REPS": lambda: reps_hyperparams(
+            task, select_nu=True, epsilon=eps, **shared
+        ),
     }
     return table[name]()
 
@@ -252,6 +258,7 @@ def test_every_scenario_has_the_documented_hyperparams(with_age):
             "init_sigma": 0.3,
             "feature_maps": ["linear", "quadratic"],
             "optimizer": {"name": "adam", "learning_rate": 0.02},
+            "reps_epsilon": 0.3,
         }
     )
     task, params = cells.make_task(config)

@@ -304,6 +304,7 @@ BUILTIN = (
     "r3jax.learn.families.basis:FAMILY",
     "r3jax.learn.families.pg:FAMILY",
     "r3jax.learn.families.pgpe:FAMILY",
+    "r3jax.learn.families.reps:FAMILY",
 )
 
 

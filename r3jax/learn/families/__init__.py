@@ -7,7 +7,9 @@
   of its buffer and gains;
 * :mod:`.pg`: the action-based policy gradients PG and AIW-PG
   (:mod:`r3jax.learn.pg`);
-* :mod:`.pgpe`: PGPE, IW-PGPE and AIW-PGPE (:mod:`r3jax.learn.pgpe`).
+* :mod:`.pgpe`: PGPE, IW-PGPE and AIW-PGPE (:mod:`r3jax.learn.pgpe`);
+* :mod:`.reps`: episodic REPS, REPS with R^3's reuse (IW-REPS) and with
+  ``nu`` by IWCV (AIW-REPS) (:mod:`r3jax.learn.reps`).
 
 The gradient families import their learners, and optax with them, only when
 they build a program: a run of R^3's family alone does not pay for optax.

@@ -17,7 +17,7 @@ import pytest
 
 import r3jax
 from r3jax.core import features
-from r3jax.learn import basis_hyperparams, family, make_scenario_loop, r3_improver
+from r3jax.learn import basis_hyperparams, es, family, make_scenario_loop, r3_improver
 from r3jax.learn.pg import pg_hyperparams
 from r3jax.learn.reps import reps_hyperparams
 from r3jax.runner import api, cells, cli, stages
@@ -202,6 +202,7 @@ def _documented(name: str, config, task):
         init_k=config.init_k,
         init_sigma=config.init_sigma,
     )
+    searched = {**shared, "init_sigma": config.es_sigma_init}  # the ES learners'
     ones = (1.0,) * (len(config.age_decay_grid) if "R3-age" in config.scenarios else 1)
     r3 = dict(age_decay_grid=ones, **shared)
     table = {
@@ -237,6 +238,11 @@ def _documented(name: str, config, task):
         "AIW-REPS": lambda: reps_hyperparams(
             task, select_nu=True, epsilon=eps, **shared
         ),
+        "CMA-ES": lambda: es.es_hyperparams(task, reuse=False, **searched),
+        "SNES": lambda: es.es_hyperparams(task, reuse=False, **searched),
+        "OpenES": lambda: es.open_es_hyperparams(
+            task, learning_rate=config.open_es_learning_rate, reuse=False, **searched
+        ),
     }
     return table[name]()
 
@@ -259,6 +265,9 @@ def test_every_scenario_has_the_documented_hyperparams(with_age):
             "feature_maps": ["linear", "quadratic"],
             "optimizer": {"name": "adam", "learning_rate": 0.02},
             "reps_epsilon": 0.3,
+            "es_sigma_init": 0.15,
+            "open_es_learning_rate": 0.2,
+            "episodes": [10],  # OpenES's population must be even
         }
     )
     task, params = cells.make_task(config)

@@ -305,6 +305,9 @@ BUILTIN = (
     "r3jax.learn.families.pg:FAMILY",
     "r3jax.learn.families.pgpe:FAMILY",
     "r3jax.learn.families.reps:FAMILY",
+    "r3jax.learn.families.es:CMA_ES",
+    "r3jax.learn.families.es:SNES",
+    "r3jax.learn.families.es:OPEN_ES",
 )
 
 

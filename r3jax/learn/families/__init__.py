@@ -9,8 +9,11 @@
   (:mod:`r3jax.learn.pg`);
 * :mod:`.pgpe`: PGPE, IW-PGPE and AIW-PGPE (:mod:`r3jax.learn.pgpe`);
 * :mod:`.reps`: episodic REPS, REPS with R^3's reuse (IW-REPS) and with
-  ``nu`` by IWCV (AIW-REPS) (:mod:`r3jax.learn.reps`).
+  ``nu`` by IWCV (AIW-REPS) (:mod:`r3jax.learn.reps`);
+* :mod:`.es`: evosax's CMA-ES, SNES and OpenES over the gains, a family
+  each (their states differ) (:mod:`r3jax.learn.es`).
 
-The gradient families import their learners, and optax with them, only when
-they build a program: a run of R^3's family alone does not pay for optax.
+The gradient and evolution-strategy families import their learners, and optax
+or evosax with them, only when they build a program: a run of R^3's family
+alone pays for neither.
 """

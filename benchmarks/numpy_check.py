@@ -2,7 +2,7 @@
 
 ``python benchmarks/numpy_check.py [--set KEY=VALUE ...]`` runs every cell of
 ``configs/fig6.yaml`` twice in float64: through the runner's own
-``run_cell`` under ``jax.enable_x64(True)``, and through
+cell program (``kind.run_cell``) under ``jax.enable_x64(True)``, and through
 ``benchmarks/numpy_r3.py`` on the same random inputs (replayed in float64).
 It reports the fraction of equal nu choices over every trial, iteration and
 scenario; at a disagreement, whether each side's choice scored within
@@ -24,9 +24,8 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import r3jax  # noqa: E402
-from benchmarks import numpy_r3  # noqa: E402
+from benchmarks import numpy_r3, runner_cell  # noqa: E402
 from r3jax.runner.config import load  # noqa: E402
-from r3jax.runner.experiments import make_points, make_task, run_cell  # noqa: E402
 from r3jax.runner.parallel import trial_mesh  # noqa: E402
 
 CONFIG = Path(__file__).resolve().parents[1] / "configs" / "fig6.yaml"
@@ -97,13 +96,14 @@ def main() -> None:
     config = load(CONFIG, tuple(args.set))
     cells = {}
     with jax.enable_x64(True):
-        task, task_params = make_task(config)
-        points = make_points(config, task)
+        parts = runner_cell.setup(config, str(CONFIG))
         mesh = trial_mesh("auto")
         for m in config.episodes:
-            ours = run_cell(config, task, points, m, lambda message: None, mesh)
+            ours = runner_cell.run_cell(
+                config, parts.kind, parts.task, parts.points, m, mesh, str(CONFIG)
+            )
             inputs = numpy_r3.prepare_inputs(config, m)
-            problem = numpy_r3.Problem.from_config(config, m, task_params)
+            problem = numpy_r3.Problem.from_config(config, m, parts.task_params)
             theirs = numpy_r3.run_cell(problem, inputs)
             cells[f"M{m}"] = compare(config, ours.arrays, theirs)
     passed = all(

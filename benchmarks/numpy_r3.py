@@ -77,19 +77,20 @@ class Problem:
     @classmethod
     def from_config(cls, config: Any, episodes: int, task_params: Any) -> "Problem":
         """From an ``IteratedConfig`` (plate task), one ``M`` and its task params."""
-        from r3jax.runner.config import scenario_nu
+        from r3jax.runner.kinds.iterated.config import scenarios as config_scenarios
 
         if config.normalizer not in NORMALIZERS:
             raise ValueError(f"unknown normalizer {config.normalizer!r}")
         if episodes % config.folds:
             raise ValueError(f"M = {episodes} is not divisible by K = {config.folds}")
         scenarios = []
-        for name in config.scenarios:
+        for _, scenario in config_scenarios(config):
             # Only the scenarios this baseline transcribes: RWR, RWR-best and
             # R3-age fit other data than the whole buffer.
+            name = scenario.name
             if name not in ("NIW", "IW", "R3", "AIW") and not name.startswith("nu="):
                 raise ValueError(f"the NumPy baseline has no scenario {name!r}")
-            nu = scenario_nu(name, config)
+            nu = scenario.fixed_nu(config)  # None: chosen by IWCV
             scenarios.append((0.0 if nu is None else float(nu), nu is None))
         p = task_params
         return cls(
@@ -146,7 +147,7 @@ def prepare_inputs(config: Any, episodes: int, keys: Any = None) -> RandomInputs
     Args:
       config: the cell's ``IteratedConfig`` (plate task).
       episodes: ``M``.
-      keys: ``[T]`` trial keys; default ``r3jax.runner.experiments.trial_keys``.
+      keys: ``[T]`` trial keys; default ``r3jax.runner.cells.trial_keys``.
 
     Returns:
       :class:`RandomInputs` in the dtype of the current ``jax_enable_x64`` mode
@@ -155,16 +156,13 @@ def prepare_inputs(config: Any, episodes: int, keys: Any = None) -> RandomInputs
     import jax
     import jax.numpy as jnp
 
+    from benchmarks.runner_cell import r3_hyperparams, r3_static
     from r3jax.core.iwcv import stratified_folds
-    from r3jax.runner.experiments import (
-        make_task,
-        trial_keys,
-    )
-    from r3jax.runner.kinds.iterated import r3_config, scenario_hyperparams
+    from r3jax.runner.cells import make_task, trial_keys
 
     task, task_params = make_task(config)
-    hp = jax.tree.map(lambda x: x[0], scenario_hyperparams(config, task, task_params))
-    cfg = r3_config(config, task, episodes)
+    hp = jax.tree.map(lambda x: x[0], r3_hyperparams(config, task, task_params))
+    cfg = r3_static(config, task, episodes)
     num_sub, num_feat = task.num_subsystems, cfg.num_features
     m, n, capacity = episodes, config.steps, cfg.capacity
     dtype = hp.init_sigma.dtype
@@ -239,6 +237,15 @@ def collect(p: Problem, k, sigma, s1, noise):
 
 def mean_return(p: Problem, k, sigma, s1, noise) -> float:
     """Monte Carlo ``J(theta)``: the mean discounted return of the episodes."""
+    return float(np.mean(episode_returns(p, k, sigma, s1, noise)))
+
+
+def episode_returns(p, k, sigma, s1, noise) -> np.ndarray:
+    """``R(d) [B]`` of every episode, accumulated on the fly (nothing recorded).
+
+    ``s1 [B, 2]``, ``noise [B, N]``; ``k`` is ``[2]`` (one policy) or ``[2, B]``
+    and ``sigma`` ``[]`` or ``[B, 1]`` (a policy per episode).
+    """
     x, xdot = s1[:, 0], s1[:, 1]
     total = np.zeros_like(x)
     discount = 1.0
@@ -253,7 +260,7 @@ def mean_return(p: Problem, k, sigma, s1, noise) -> float:
         reward = -(q0 * x * x + q1 * xdot * xdot) - p.action_cost * angle**2
         total += discount * reward
         discount *= p.gamma
-    return float(np.mean(total))
+    return total
 
 
 def episode_rows(obs, actions) -> np.ndarray:

@@ -16,9 +16,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks import numpy_r3  # noqa: E402
+from benchmarks import numpy_r3, runner_cell  # noqa: E402
 from r3jax.runner.config import load  # noqa: E402
-from r3jax.runner.experiments import make_points, make_task  # noqa: E402
 
 
 def main() -> None:
@@ -33,9 +32,8 @@ def main() -> None:
     )
     args = parser.parse_args()
     config = load(args.config, tuple(args.set))
-    task, _ = make_task(config, args.config)
+    points = runner_cell.setup(config, args.config).points
     numpy_seconds = 0.0
-    points = make_points(config, task, args.config)
     for point in points:
         for m in config.episodes:
             problem = numpy_r3.Problem.from_config(point.config, m, point.task_params)

@@ -35,10 +35,36 @@ measurement to the next, and the best is the floor that is hardest to meet.
 It first byte-compiles r3jax and the benchmarks, as an installed package is
 (``timing.byte_compile`` says why).
 
-With ``--rounds R`` the three commands and the peaks run ``R`` times, alternated
-(``timing.alternate``), and every figure is the median. Prints a table and,
-as the last line, one JSON object: per ``T`` the seconds and ratios, and
-``numpy_over_r3jax_{cold,warm}_T`` and ``run_over_floor_T`` at the top.
+Every run also measures, after the Fig. 6 sweep:
+
+* **Fig. 5** (``configs/fig5.yaml``, ``kind: one_step``: M in {5, ..., 50},
+  20 trials, an 11-point nu grid, 1000 evaluation episodes): ``r3jax run``
+  cold and warm as above, against the float64 NumPy baseline
+  ``numpy_one_step.py`` (vectorised over trials, nu, folds and episodes; its
+  compute alone, after replaying r3jax's draws), alternated:
+  ``numpy_over_r3jax_cold_fig5`` (and ``_warm_fig5``), the seconds behind
+  them (``r3jax_cold_fig5_s``, ``r3jax_warm_fig5_s``, ``numpy_fig5_s``) and
+  every figure under ``fig5``;
+* **programs**: how many programs a cold run compiles, the ``"compile"``
+  phases of its timeline: ``programs_compiled_fig6`` (from the first trial
+  count's cold run; the count is the same at every ``T``, each kept as
+  ``trials[T]["programs_compiled"]``) and ``programs_compiled_fig5``;
+* **one Fig. 6 program's size**: the cell M = 5 at 20 trials (R^3's family,
+  NIW, IW and R3 in one program), as the runner builds it, counted by
+  ``profile_cells.py --counts-only`` in a process of its own with no
+  compilation cache: ``hlo_instructions_fig6`` (optimised-HLO instructions),
+  ``compile_seconds_fig6_program`` (XLA's compile of the lowered program,
+  tracing and lowering apart) and, under ``fig6_program``, where the
+  instructions are (by opcode, fusions, ``while`` loops, StableHLO ops by
+  r3jax component) and XLA's cost analysis.
+
+With ``--rounds R`` each set of commands (and the peaks) runs ``R`` times,
+alternated (``timing.alternate``), and every figure is the median.
+``--quick`` runs a smoke version: ``iterations=3 eval_episodes=20`` for Fig.
+6 (its program too), ``trials=2 eval_episodes=50`` for Fig. 5. Prints a
+table and, as the last line, one JSON object: per ``T`` the seconds and
+ratios, and ``numpy_over_r3jax_{cold,warm}_T`` and ``run_over_floor_T`` at
+the top, beside the keys above.
 """
 
 import argparse
@@ -65,6 +91,10 @@ from r3jax.runner.config import load  # noqa: E402
 
 CONFIG = "configs/fig6.yaml"
 QUICK = ("iterations=3", "eval_episodes=20")
+FIG5 = "configs/fig5.yaml"
+FIG5_QUICK = ("trials=2", "eval_episodes=50")
+#: The Fig. 6 program whose size is reported: the cell M = 5 at 20 trials.
+PROGRAM_SETS = ("episodes=[5]", "trials=20")
 CELL = re.compile(r" (M\d+)\b")
 
 
@@ -94,11 +124,26 @@ def run_phase(timeline: list) -> dict:
     return {"seconds": busy, "spans": spans}
 
 
-class Sweep:
-    """The three commands at one trial count, in a scratch folder."""
+def programs_compiled(timeline: list) -> int:
+    """How many programs a run compiled (or, warm, loaded): its ``"compile"``
+    phases in ``summary.json["timing"]["timeline"]``."""
+    return sum(phase == "compile" for _, phase, _, _ in timeline)
 
-    def __init__(self, scratch: Path, sets: tuple[str, ...]):
+
+class Sweep:
+    """The commands of one config at one set of ``--set``s, in a scratch folder:
+    ``r3jax run`` cold and warm, and the NumPy baseline ``numpy_script``
+    (which prints ``numpy_seconds`` on its last line)."""
+
+    def __init__(
+        self,
+        scratch: Path,
+        sets: tuple[str, ...],
+        config: str = CONFIG,
+        numpy_script: str = "benchmarks/numpy_sweep.py",
+    ):
         self.scratch, self.sets = scratch, sets
+        self.config, self.numpy_script = config, numpy_script
         self.runs = 0
 
     def r3jax(self, cache: Path, force: bool) -> dict:
@@ -106,7 +151,7 @@ class Sweep:
         # A fresh run directory every time: an earlier round's finished cells
         # would otherwise be reused, and a "cold" run would compute nothing.
         shutil.rmtree(out, ignore_errors=True)
-        command = python("-m", "r3jax", "run", CONFIG, "--out", str(out))
+        command = python("-m", "r3jax", "run", self.config, "--out", str(out))
         command += ["--cache-dir", str(cache)]
         for item in self.sets:
             command += ["--set", item]
@@ -119,6 +164,7 @@ class Sweep:
             "devices": timing["devices"],
             "cells": timing["cells"],
             "run_phase": run_phase(timing["timeline"]),
+            "programs_compiled": programs_compiled(timing["timeline"]),
         }
 
     def cold_and_warm(self) -> tuple[dict, dict]:
@@ -130,7 +176,7 @@ class Sweep:
         return cold, warm
 
     def numpy(self, score_fixed: bool = False) -> dict:
-        command = python("benchmarks/numpy_sweep.py", CONFIG)
+        command = python(self.numpy_script, self.config)
         for item in self.sets:
             command += ["--set", item]
         command += ["--score-fixed"] if score_fixed else []
@@ -154,71 +200,127 @@ def sets_for(trials: int, quick: bool) -> tuple[str, ...]:
     return (*QUICK, f"trials={trials}") if quick else (f"trials={trials}",)
 
 
+def median_of(records: list[dict], *path: str) -> float:
+    """The median over ``records`` of the value at ``path`` in each."""
+    values = []
+    for record in records:
+        for key in path:
+            record = record[key]
+        values.append(record)
+    return median(values)
+
+
+def process_variants(sweep: Sweep, records: dict) -> dict:
+    """:func:`timing.alternate`'s variants ``r3jax`` (a cold and a warm
+    process) and ``numpy``, each appending what it measured to ``records``."""
+
+    def r3jax_pair() -> float:
+        cold, warm = sweep.cold_and_warm()
+        records["cold"].append(cold)
+        records["warm"].append(warm)
+        return cold["seconds"]
+
+    def numpy() -> float:
+        records["numpy"].append(sweep.numpy())
+        return records["numpy"][-1]["seconds"]
+
+    return {"r3jax": r3jax_pair, "numpy": numpy}
+
+
+def summarise(records: dict) -> dict:
+    """The medians of the measurements in ``records`` (``cold``, ``warm``,
+    ``numpy``), per cell too, and NumPy's compute over r3jax's processes."""
+    cold, warm = records["cold"], records["warm"]
+    result = {
+        "r3jax_cold_s": median_of(cold, "seconds"),
+        "r3jax_warm_s": median_of(warm, "seconds"),
+        "numpy_s": median_of(records["numpy"], "seconds"),
+        "numpy_process_s": median_of(records["numpy"], "process_seconds"),
+        "run_phase_warm_s": median_of(warm, "run_phase", "seconds"),
+        "run_phase_cold_s": median_of(cold, "run_phase", "seconds"),
+        # The same programs every time: the last cold run's count.
+        "programs_compiled": cold[-1]["programs_compiled"],
+        "devices": warm[-1]["devices"],
+        "rounds": records,
+    }
+    for cell in warm[-1]["cells"]:
+        for side, rounds in (("cold", cold), ("warm", warm)):
+            for phase in ("compile", "run"):
+                result[f"{side}_{cell}_{phase}_s"] = median_of(
+                    rounds, "cells", cell, f"{phase}_seconds"
+                )
+    for side in ("cold", "warm"):
+        result[f"numpy_over_r3jax_{side}"] = (
+            result["numpy_s"] / result[f"r3jax_{side}_s"]
+        )
+    return result
+
+
 def measure(trials: int, rounds: int, quick: bool, peak_samples: list) -> dict:
-    """Every figure at ``trials`` but the floor (:func:`with_floor`); each
-    round also adds a sample of the peaks to ``peak_samples``."""
+    """Every Fig. 6 figure at ``trials`` but the floor (:func:`with_floor`);
+    each round also adds a sample of the peaks to ``peak_samples``."""
     sets = sets_for(trials, quick)
     records = {"cold": [], "warm": [], "numpy": [], "numpy_score_fixed": []}
     with tempfile.TemporaryDirectory(prefix="r3jax-plate-sweep-") as tmp:
         sweep = Sweep(Path(tmp), sets)
 
-        def r3jax_pair() -> float:
-            cold, warm = sweep.cold_and_warm()
-            records["cold"].append(cold)
-            records["warm"].append(warm)
-            return cold["seconds"]
-
-        def numpy(score_fixed=False) -> float:
-            name = "numpy_score_fixed" if score_fixed else "numpy"
-            records[name].append(sweep.numpy(score_fixed))
-            return records[name][-1]["seconds"]
+        def numpy_score_fixed() -> float:
+            records["numpy_score_fixed"].append(sweep.numpy(score_fixed=True))
+            return records["numpy_score_fixed"][-1]["seconds"]
 
         def peaks() -> float:
             peak_samples.append(measure_peaks())
             return 0.0
 
-        alternate(
-            {
-                "r3jax": r3jax_pair,
-                "numpy": numpy,
-                "numpy_score_fixed": lambda: numpy(score_fixed=True),
-                "peaks": peaks,
-            },
-            rounds,
-        )
-
-    def mid(name, *path):
-        values = []
-        for record in records[name]:
-            for key in path:
-                record = record[key]
-            values.append(record)
-        return median(values)
-
-    result = {
-        "r3jax_cold_s": mid("cold", "seconds"),
-        "r3jax_warm_s": mid("warm", "seconds"),
-        "numpy_s": mid("numpy", "seconds"),
-        "numpy_process_s": mid("numpy", "process_seconds"),
-        "numpy_score_fixed_s": mid("numpy_score_fixed", "seconds"),
-        "run_phase_warm_s": mid("warm", "run_phase", "seconds"),
-        "run_phase_cold_s": mid("cold", "run_phase", "seconds"),
-        "devices": records["warm"][-1]["devices"],
-        "rounds": records,
-    }
-    for cell in records["warm"][-1]["cells"]:
-        for side in ("cold", "warm"):
-            for phase in ("compile", "run"):
-                result[f"{side}_{cell}_{phase}_s"] = mid(
-                    side, "cells", cell, f"{phase}_seconds"
-                )
-    result["numpy_over_r3jax_cold"] = result["numpy_s"] / result["r3jax_cold_s"]
-    result["numpy_over_r3jax_warm"] = result["numpy_s"] / result["r3jax_warm_s"]
+        variants = process_variants(sweep, records)
+        variants.update(numpy_score_fixed=numpy_score_fixed, peaks=peaks)
+        alternate(variants, rounds)
+    result = summarise(records)
+    result["numpy_score_fixed_s"] = median_of(records["numpy_score_fixed"], "seconds")
     for side in ("cold", "warm"):
         result[f"numpy_score_fixed_over_r3jax_{side}"] = (
             result["numpy_score_fixed_s"] / result[f"r3jax_{side}_s"]
         )
     return result
+
+
+def measure_fig5(rounds: int, quick: bool) -> dict:
+    """``configs/fig5.yaml`` (``kind: one_step``) as a user times it: ``r3jax
+    run`` cold and warm against the NumPy baseline ``numpy_one_step.py``'s
+    compute, alternated ``rounds`` times; :func:`summarise`'s figures."""
+    records = {"cold": [], "warm": [], "numpy": []}
+    with tempfile.TemporaryDirectory(prefix="r3jax-plate-sweep-fig5-") as tmp:
+        sets = FIG5_QUICK if quick else ()
+        sweep = Sweep(Path(tmp), sets, FIG5, "benchmarks/numpy_one_step.py")
+        alternate(process_variants(sweep, records), rounds)
+    return summarise(records)
+
+
+def measure_program(rounds: int, quick: bool) -> dict:
+    """One Fig. 6 program's size and compile seconds: the cell M = 5 at 20
+    trials (its one program, R^3's family: NIW, IW, R3), as the runner builds
+    it, by ``profile_cells.py --counts-only`` in a process of its own, with no
+    compilation cache, ``rounds`` times.
+
+    Returns ``profile_cells.hlo_counts``' figures (optimised-HLO instructions,
+    by opcode in ``hlo_top``; StableHLO ops by r3jax component; fusions,
+    ``while`` loops, XLA's cost analysis) and the seconds of tracing,
+    lowering and XLA's compile (``trace_s``, ``lower_s``, ``compile_s``:
+    medians; ``compile_s_samples`` every compile's).
+    """
+    command = python("benchmarks/profile_cells.py", "--counts-only")
+    for item in (*QUICK, *PROGRAM_SETS) if quick else PROGRAM_SETS:
+        command += ["--set", item]
+    samples = []
+    for _ in range(rounds):
+        done = run_process(command)
+        reported = json.loads(done.stdout.strip().splitlines()[-1])
+        samples.append({"devices": reported["devices"], **reported["cells"]["M5"]})
+    program = dict(samples[-1])
+    for key in ("trace_s", "lower_s", "compile_s"):
+        program[key] = median([sample[key] for sample in samples])
+    program["compile_s_samples"] = [sample["compile_s"] for sample in samples]
+    return program
 
 
 def with_floor(result: dict, trials: int, quick: bool, peaks: dict) -> dict:
@@ -258,12 +360,28 @@ def print_table(results: dict) -> None:
         print(f"{label:34s}{cells}")
 
 
+def print_fig5_and_program(fig5: dict, program: dict) -> None:
+    print(
+        f"Fig. 5: r3jax cold {fig5['r3jax_cold_s']:.3f} s, warm "
+        f"{fig5['r3jax_warm_s']:.3f} s, NumPy {fig5['numpy_s']:.3f} s; NumPy / "
+        f"r3jax cold {fig5['numpy_over_r3jax_cold']:.3f}x, warm "
+        f"{fig5['numpy_over_r3jax_warm']:.3f}x; {fig5['programs_compiled']} programs"
+    )
+    print(
+        f"Fig. 6 program (M = 5, 20 trials): {program['hlo_instructions']} HLO "
+        f"instructions ({program['hlo_fusions']} fusions, {program['hlo_while']} "
+        f"while), XLA compile {program['compile_s']:.2f} s"
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--trials", type=int, nargs="+", default=[20, 200])
     parser.add_argument("--rounds", type=int, default=1)
     parser.add_argument(
-        "--quick", action="store_true", help=f"smoke version: {' '.join(QUICK)}"
+        "--quick",
+        action="store_true",
+        help=f"smoke version: {' '.join(QUICK)} (Fig. 5: {' '.join(FIG5_QUICK)})",
     )
     args = parser.parse_args()
     byte_compile(ROOT, "r3jax", "benchmarks")
@@ -274,7 +392,10 @@ def main() -> None:
     peaks = best_peaks(peak_samples)
     for t, result in results.items():
         with_floor(result, t, args.quick, peaks)
+    fig5 = measure_fig5(args.rounds, args.quick)
+    program = measure_program(args.rounds, args.quick)
     print_table(results)
+    print_fig5_and_program(fig5, program)
     line = {
         "machine": {"cpus": os.cpu_count()},
         "peaks": peaks,
@@ -294,6 +415,17 @@ def main() -> None:
         for key in ("r3jax_cold_s", "r3jax_warm_s", "numpy_s", "numpy_score_fixed_s"):
             line[f"{key[:-2]}_{t}_s"] = result[key]
         line["trials"][str(t)] = result
+    line["hlo_instructions_fig6"] = program["hlo_instructions"]
+    line["compile_seconds_fig6_program"] = program["compile_s"]
+    line["fig6_program"] = program
+    # The same programs at every trial count: the first one's.
+    line["programs_compiled_fig6"] = results[args.trials[0]]["programs_compiled"]
+    line["programs_compiled_fig5"] = fig5["programs_compiled"]
+    for side in ("cold", "warm"):
+        line[f"numpy_over_r3jax_{side}_fig5"] = fig5[f"numpy_over_r3jax_{side}"]
+        line[f"r3jax_{side}_fig5_s"] = fig5[f"r3jax_{side}_s"]
+    line["numpy_fig5_s"] = fig5["numpy_s"]
+    line["fig5"] = fig5
     print(json.dumps(line))
 
 

@@ -1,6 +1,7 @@
 """Where a cold start of the Fig. 6 sweep goes, cell by cell.
 
-``python benchmarks/profile_cells.py [--set KEY=VALUE ...] [--rounds R]``
+``python benchmarks/profile_cells.py [--set KEY=VALUE ...] [--rounds R]
+[--counts-only]``
 takes each cell's program from the runner itself (the function and
 arguments ``r3jax.runner.kinds.iterated.run_cell`` hands to
 ``r3jax.runner.programs.compiled``, on the devices ``r3jax run`` would use) and
@@ -22,6 +23,9 @@ measures, with no compilation cache:
 * **side by side**: both cells' compiles one after the other against both at
   once in two threads (as the runner does on a CPU), alternated ``R`` rounds
   (default 2); medians.
+
+``--counts-only`` keeps the stages' seconds, the op counts and the cost
+analysis alone (one compile per cell; ``plate_sweep.py`` reads them so).
 
 Prints a summary and, as its last line, one JSON object with every figure.
 """
@@ -48,19 +52,21 @@ r3jax.configure_cpu()
 
 import jax  # noqa: E402
 
+from benchmarks import runner_cell  # noqa: E402
 from benchmarks.timing import ROOT, alternate, median  # noqa: E402
-from r3jax.runner import experiments, parallel, programs  # noqa: E402
+from r3jax.runner import parallel, programs  # noqa: E402
 from r3jax.runner.config import load  # noqa: E402
+from r3jax.runner.kind import lookup  # noqa: E402
 
 CONFIG = ROOT / "configs" / "fig6.yaml"
 #: r3jax source files, grouped into the components of one iteration.
 COMPONENTS = {
     "rollout": ("learn/rollout.py", "tasks/plate.py", "core/policy.py"),
     "summaries": ("core/stats.py", "core/returns.py", "learn/buffer.py"),
-    "iwcv": ("core/iwcv.py",),
+    "iwcv": ("core/iwcv.py", "core/folds.py", "core/selection.py"),
     "fit": ("core/aiw.py",),
-    "loop": ("learn/loop.py",),
-    "improver": ("learn/r3.py",),
+    "loop": ("learn/loop.py", "learn/iteration.py"),
+    "improver": ("learn/r3.py", "learn/subsystem.py", "learn/base.py"),
 }
 
 
@@ -70,8 +76,11 @@ class _Captured(Exception):
 
 
 def runner_program(config, task, points, m, mesh):
-    """``(function, args, out_shardings)`` of cell ``m``, as the runner lowers
-    it: ``run_cell`` is called with ``programs.compiled`` intercepted."""
+    """``(function, args, out_shardings)`` of cell ``m``'s first program, as
+    the runner lowers it: the kind's ``run_cell`` is called with
+    ``programs.compiled`` intercepted. (``ab_cells.py`` calls it, and
+    :func:`runner_setup`, in each tree it compares: keep their signatures.)"""
+    kind = lookup(config.kind)
 
     def intercept(function, args, identity, out_shardings=None):
         raise _Captured(function, args, out_shardings)
@@ -79,7 +88,7 @@ def runner_program(config, task, points, m, mesh):
     original = programs.compiled
     programs.compiled = intercept
     try:
-        experiments.run_cell(config, task, points, m, lambda message: None, mesh)
+        runner_cell.run_cell(config, kind, task, points, m, mesh, str(CONFIG))
     except _Captured as captured:
         return captured.function, captured.args, captured.out_shardings
     finally:
@@ -166,9 +175,8 @@ def runner_setup(config) -> tuple:
     """``(task, points, mesh)`` of ``config``, on the devices ``r3jax run``
     would use (in one process), for :func:`runner_program`."""
     parallel.request_devices(config.devices, 1, config.trials)
-    task, _ = experiments.make_task(config)
-    points = experiments.make_points(config, task)
-    return task, points, parallel.trial_mesh(config.devices)
+    parts = runner_cell.setup(config, str(CONFIG))
+    return parts.task, parts.points, parallel.trial_mesh(config.devices)
 
 
 def profiled(call, skip: tuple[str, ...] = ("$",)) -> tuple[float, collections.Counter]:
@@ -214,7 +222,9 @@ def traced_by_function(function, args, out_shardings) -> dict:
     return {name: round(seconds, 3) for name, seconds in top}
 
 
-def profile_cell(function, args, out_shardings) -> dict:
+def profile_cell(function, args, out_shardings, counts_only: bool = False) -> dict:
+    """One cell's stages timed and its ops counted; unless ``counts_only``,
+    also XLA by pass and tracing by function (two more compiles' worth)."""
     jitted = jax.jit(function, out_shardings=out_shardings)
     start = time.perf_counter()
     traced = jitted.trace(*args)
@@ -223,16 +233,18 @@ def profile_cell(function, args, out_shardings) -> dict:
     lowered_at = time.perf_counter()
     compiled = lowered.compile()
     done = time.perf_counter()
-    profiled_s, passes = xla_passes(traced)
-    return {
+    result = {
         "trace_s": traced_at - start,
         "lower_s": lowered_at - traced_at,
         "compile_s": done - lowered_at,
-        "compile_profiled_s": profiled_s,
-        "xla_ms_by_event": passes,
-        "trace_by_function_s": traced_by_function(function, args, out_shardings),
         **hlo_counts(lowered, compiled),
-    }, traced
+    }
+    if not counts_only:
+        result["compile_profiled_s"], result["xla_ms_by_event"] = xla_passes(traced)
+        result["trace_by_function_s"] = traced_by_function(
+            function, args, out_shardings
+        )
+    return result, traced
 
 
 def side_by_side(traced: dict, rounds: int) -> dict:
@@ -267,6 +279,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument(
+        "--counts-only",
+        action="store_true",
+        help="only the stages' seconds and the op counts: no profiled compile, "
+        "no cProfile of the tracing, no side-by-side compiles",
+    )
     args = parser.parse_args()
     config = load(CONFIG, tuple(args.set))
     task, points, mesh = runner_setup(config)
@@ -274,8 +292,11 @@ def main() -> None:
     traced = {}
     for m in config.episodes:
         program = runner_program(config, task, points, m, mesh)
-        result["cells"][f"M{m}"], traced[f"M{m}"] = profile_cell(*program)
-    result["side_by_side"] = side_by_side(traced, args.rounds)
+        result["cells"][f"M{m}"], traced[f"M{m}"] = profile_cell(
+            *program, counts_only=args.counts_only
+        )
+    if not args.counts_only:
+        result["side_by_side"] = side_by_side(traced, args.rounds)
     for name, cell in result["cells"].items():
         print(
             f"{name}: trace {cell['trace_s']:.2f} s, lower {cell['lower_s']:.2f} s, "
@@ -284,12 +305,14 @@ def main() -> None:
             f"fusions, {cell['hlo_while']} while)"
         )
         print(f"  StableHLO by component: {cell['stablehlo_by_component']}")
-        print(f"  XLA ms: {dict(list(cell['xla_ms_by_event'].items())[:12])}")
-    both = result["side_by_side"]
-    print(
-        f"XLA compiles of all cells: one by one {both['one_by_one_s']:.2f} s, "
-        f"side by side {both['together_s']:.2f} s"
-    )
+        if "xla_ms_by_event" in cell:
+            print(f"  XLA ms: {dict(list(cell['xla_ms_by_event'].items())[:12])}")
+    if "side_by_side" in result:
+        both = result["side_by_side"]
+        print(
+            f"XLA compiles of all cells: one by one {both['one_by_one_s']:.2f} s, "
+            f"side by side {both['together_s']:.2f} s"
+        )
     print(json.dumps(result))
 
 

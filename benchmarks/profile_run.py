@@ -52,16 +52,22 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks import floor  # noqa: E402
+from benchmarks.runner_cell import r3_static  # noqa: E402
 from benchmarks.timing import ROOT, median  # noqa: E402
 from r3jax.core.iwcv import select_nu_and_rho  # noqa: E402
 from r3jax.core.stats import trajectory_log_likelihood  # noqa: E402
-from r3jax.learn import r3  # noqa: E402
+from r3jax.learn import base, r3, subsystem  # noqa: E402
 from r3jax.learn.buffer import append  # noqa: E402
 from r3jax.learn.loop import make_loop, summarise_dataset  # noqa: E402
 from r3jax.learn.rollout import episode_start, rollout_batch  # noqa: E402
-from r3jax.runner import experiments, learners, parallel  # noqa: E402
+from r3jax.runner import cells, parallel  # noqa: E402
 from r3jax.runner.config import load  # noqa: E402
-from r3jax.runner.kinds.iterated import scenario_hyperparams  # noqa: E402
+from r3jax.runner.kind import lookup  # noqa: E402
+from r3jax.runner.kinds.iterated.program import (  # noqa: E402
+    family_loop,
+    grouped,
+    scenario_hyperparams,
+)
 
 CONFIG = ROOT / "configs" / "fig6.yaml"
 
@@ -96,7 +102,7 @@ def components(config, task, m: int, state, hp):
     """``{name: (function, args, donate)}``: the sub-programs of one iteration,
     at ``state`` (``[S, T, ...]``, the runner's chunked layout) halfway through
     a run."""
-    static = learners.static_config(config, task, m, learners.FAMILIES[0])
+    static = r3_static(config, task, m)
     n, e, features = static.steps, static.eval_episodes, static.features
     # The same for every scenario (common random numbers): trial-only.
     key, eval_key = state.key[0], state.eval_key[0]
@@ -145,7 +151,7 @@ def components(config, task, m: int, state, hp):
         return improver.improve(key_improve, buffer, policy, (), hp)[0]
 
     def folds(key_improve, buffer):
-        return r3._buffer_folds(key_improve, buffer, static)
+        return subsystem.buffer_folds(key_improve, buffer, static)
 
     trial_buffer = jax.tree.map(lambda x: x[0], buffer)
     fold_ids, fold_order = jax.jit(jax.vmap(folds))(key_improve, trial_buffer)
@@ -157,13 +163,13 @@ def components(config, task, m: int, state, hp):
             log_w = trajectory_log_likelihood(stats, k, sigma) - log_p
             return log_w, r3.best_episodes(em_weights, use, hp.best_n)
 
-        subs = r3._per_subsystem(
+        subs = base.per_subsystem(
             (buffer.stats, buffer.em_weights, buffer.log_p_behaviour)
         )
         return jax.vmap(one)(policy.k, policy.sigma, *subs)
 
     log_w, use = jax.jit(over_cell(prepare, "bbs"))(buffer, policy, hp)
-    per_sub = jax.vmap(jax.vmap(r3._per_subsystem))(
+    per_sub = jax.vmap(jax.vmap(base.per_subsystem))(
         (buffer.stats, buffer.returns, buffer.em_weights, buffer.log_p_behaviour)
     )
     # R^3-age's exponents depend on the mask and the ids alone: trial-only.
@@ -223,26 +229,26 @@ def components(config, task, m: int, state, hp):
 
 
 def profile_cell(config, task, m: int, mesh, rounds: int, peaks: dict) -> dict:
-    family, names = learners.families(config.scenarios)[0]
-    static = learners.static_config(config, task, m, family)
+    family, chosen = grouped(config)[0]
+    static = family.static_config(config, task, m)
     loop = make_loop(static, family.improver(config, static))
-    points = experiments.make_points(config, task)
+    points = cells.make_points(lookup(config.kind), config, task, str(CONFIG))
     hp = parallel.place(
-        scenario_hyperparams(points[0].config, task, points[0].task_params, names),
+        scenario_hyperparams(
+            points[0].config, task, points[0].task_params, family, chosen
+        ),
         mesh,
         None,
     )
-    keys = experiments.sharded_trial_keys(config, m, mesh)
+    keys = cells.sharded_trial_keys(config, m, mesh)
     by_trial = parallel.trial_sharding(mesh, axis=1)
     # The whole run as the runner builds it (R^3's improver in turn, so that
     # NIW and IW skip IWCV); the components below run every scenario side by
     # side, IWCV included.
     select_nu = np.asarray(hp.select_nu)
-    train = experiments.with_key_data(
-        learners.family_loop(config, static, family, select_nu).train
-    )
+    train = cells.with_key_data(family_loop(config, static, family, select_nu).train)
     init = jax.jit(
-        experiments.with_key_data(jax.vmap(jax.vmap(loop.init, (0, None)), (None, 0))),
+        cells.with_key_data(jax.vmap(jax.vmap(loop.init, (0, None)), (None, 0))),
         out_shardings=by_trial,
     )
     half = config.iterations // 2
@@ -349,7 +355,7 @@ def main() -> None:
     sets = tuple(args.set) if args.set is not None else ("trials=200",)
     config = load(CONFIG, sets)
     parallel.request_devices(config.devices, 1, config.trials)
-    task, _ = experiments.make_task(config)
+    task, _ = cells.make_task(config, str(CONFIG))
     mesh = parallel.trial_mesh(config.devices)
     peaks = floor.measure_peaks()
     result = {"sets": list(sets), "devices": int(mesh.devices.size), "cells": {}}

@@ -2,10 +2,10 @@
 
 ``python benchmarks/scaling.py [--eval-episodes E] [--repeats R] [--quick]``
 times the Fig. 6 program of one cell (``vmap`` over the NIW/IW/R3 scenarios
-of ``vmap`` over trials of ``make_r3(...).train``, float32, as
-``r3jax.runner.experiments`` builds it on one device) while one size varies
-and the others stay at the Fig. 6 defaults (20 trials, 30 iterations, an
-11-point nu grid, M = 5, K = 5, N = 20):
+of ``vmap`` over trials of ``make_r3(...).train``, float32, R^3's family as
+``kind: iterated`` builds it, on one device) while one size varies and the
+others stay at the Fig. 6 defaults (20 trials, 30 iterations, an 11-point nu
+grid, M = 5, K = 5, N = 20):
 
 * trials T in {1, 4, 16, 64, 256};
 * iterations L in {5, 10, 20, 40} (the buffer capacity ``L M`` grows too);
@@ -25,27 +25,31 @@ prints a table and, as the last line, one JSON object.
 import argparse
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
-import jax
-import matplotlib
-import matplotlib.ticker
-import numpy as np
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import r3jax
-from r3jax.learn.r3 import R3Config, make_r3
-from r3jax.runner.config import load
-from r3jax.runner.experiments import make_task, trial_keys
-from r3jax.runner.kinds.iterated import scenario_hyperparams
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import r3jax  # noqa: E402
 
 # The CPU settings of ``r3jax run``, before JAX starts its backend (importing
 # r3jax sets none of them).
 r3jax.configure_cpu()
+
+import jax  # noqa: E402
+import matplotlib  # noqa: E402
+import matplotlib.ticker  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.runner_cell import r3_hyperparams, r3_static  # noqa: E402
+from r3jax.learn.r3 import make_r3  # noqa: E402
+from r3jax.runner.cells import make_task, trial_keys  # noqa: E402
+from r3jax.runner.config import load  # noqa: E402
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 CONFIG = HERE.parent / "configs" / "fig6.yaml"
@@ -78,23 +82,9 @@ def time_point(point: dict, eval_episodes: int, repeats: int) -> dict:
         ),
     )
     task, task_params = make_task(config)
-    r3 = make_r3(
-        R3Config(
-            task=task,
-            iterations=config.iterations,
-            episodes=point["M"],
-            steps=config.steps,
-            folds=config.folds,
-            normalizer=config.normalizer,
-            eval_episodes=config.eval_episodes,
-            nu_grid_size=len(config.nu_grid),
-        )
-    )
+    r3 = make_r3(r3_static(config, task, point["M"]))
     program = jax.vmap(jax.vmap(r3.train, (0, None)), (None, 0))
-    args = (
-        trial_keys(config, point["M"]),
-        scenario_hyperparams(config, task, task_params),
-    )
+    args = (trial_keys(config, point["M"]), r3_hyperparams(config, task, task_params))
     start = time.perf_counter()
     compiled = jax.jit(program).lower(*args).compile()
     compile_s = time.perf_counter() - start

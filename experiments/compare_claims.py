@@ -34,7 +34,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from r3jax.runner.plots import STYLE  # noqa: E402
+from r3jax.learn.family import scenario_of  # noqa: E402
 
 FRACTION = 0.5
 
@@ -57,6 +57,13 @@ def best_arrays(stored, summary: dict, m: int) -> dict[str, np.ndarray]:
     }
 
 
+def style_of(name: str) -> dict:
+    """A scenario's curve style, as its built-in family declares it (the
+    default style for a user family's scenario)."""
+    found = scenario_of(name)
+    return found[1].plot_style() if found else dict(marker=".", label=name)
+
+
 def plot(path: Path, summary: dict, m: int, total, threshold: float) -> None:
     """Mean curves with ± 1 s.e. bands, on axes that keep the others legible
     when a scenario diverges."""
@@ -69,7 +76,7 @@ def plot(path: Path, summary: dict, m: int, total, threshold: float) -> None:
     fig, ax = plt.subplots(figsize=(9.6, 4.6))
     x = np.arange(1, mean.shape[1] + 1)
     for s, name in enumerate(summary["scenarios"]):
-        style = dict(STYLE.get(name, dict(marker=".", label=name)))
+        style = style_of(name)
         if np.nanmin(mean[s]) < bottom - margin or not np.isfinite(mean[s]).all():
             style["label"] += " (leaves the axes)"
         ax.plot(x, mean[s], markersize=4, **style)

@@ -1,10 +1,11 @@
 """Why does the learned exploration ``sigma`` barely shrink on the arm?
 
-Runs the R^3 loop exactly as the runner builds it (``r3_config``,
-``scenario_hyperparams``, ``make_task``, ``make_r3``, the trial keys of
-``trial_keys``), for a few trials and iterations, on the arm (configs/fig9.yaml)
-and on the toy plate (configs/fig6.yaml, ``M = 5``), then takes the final
-buffer and the per-iteration metrics apart:
+Runs the R^3 loop exactly as the runner builds it (R^3's family's static
+config and hyper-parameters, ``benchmarks/runner_cell.py``; ``make_task``,
+``make_r3``, the trial keys of ``trial_keys``), for a few trials and
+iterations, on the arm (configs/fig9.yaml) and on the toy plate
+(configs/fig6.yaml, ``M = 5``), then takes the final buffer and the
+per-iteration metrics apart:
 
 1. **EM weight contrast** inside every dataset ``D^l``: ``max/min R'(d)``, the
    Kish ESS of ``R'`` over its ``M`` episodes (as a fraction of ``M``), over
@@ -47,17 +48,23 @@ Prints a compact table and writes every number to ``--out`` as JSON.
 import argparse
 import json
 import math
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from r3jax._xla import ensure_cpu_flags
+# The repository root, for benchmarks/runner_cell.py.
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from r3jax._xla import ensure_cpu_flags  # noqa: E402
 
 ensure_cpu_flags()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from benchmarks.runner_cell import r3_hyperparams, r3_static  # noqa: E402
 from r3jax.core.aiw import (  # noqa: E402
     effective_sample_size,
     flattened_log_weights,
@@ -71,13 +78,8 @@ from r3jax.core.stats import (  # noqa: E402
     trajectory_log_likelihood,
 )
 from r3jax.learn.r3 import make_r3  # noqa: E402
+from r3jax.runner.cells import make_task, trial_keys  # noqa: E402
 from r3jax.runner.config import load  # noqa: E402
-from r3jax.runner.experiments import (  # noqa: E402
-    make_task,
-    r3_config,
-    scenario_hyperparams,
-    trial_keys,
-)
 
 SHARPEN = (1.0, 5.0, 20.0, 100.0)
 SUBSYSTEMS = {"wam": ("roll", "pitch"), "plate": ("x",)}
@@ -102,8 +104,8 @@ def run(config_path, overrides, scenarios):
     config = load(config_path, tuple(overrides))
     task, task_params = make_task(config, config_path)
     episodes = config.episodes[0]
-    loop = make_r3(r3_config(config, task, episodes))
-    hp = scenario_hyperparams(config, task, task_params)
+    loop = make_r3(r3_static(config, task, episodes))
+    hp = r3_hyperparams(config, task, task_params)
     reuse = np.asarray([name != RWR for name in scenarios])
     hp = hp._replace(reuse=jnp.asarray(reuse))
     keys = trial_keys(config, episodes)
@@ -352,7 +354,7 @@ def summarise(config, state, metrics, out, labels, reuse):
     m = config.episodes[0]
     num_iter = config.iterations
     s_count, t_count = arrays["sigma"].shape[:2]
-    names = SUBSYSTEMS[config.task_name]
+    names = SUBSYSTEMS[config.task]
     em_all = np.asarray(buf.em_weights, np.float64)  # [S, T, C, A]
     ret_all = np.asarray(buf.returns, np.float64)
     steps_all = np.asarray(buf.stats.steps, np.float64)

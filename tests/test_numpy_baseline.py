@@ -17,15 +17,12 @@ import numpy as np
 import pytest
 
 from benchmarks import numpy_r3
+from benchmarks.runner_cell import r3_hyperparams, r3_static
 from r3jax.core.iwcv import iwcv_scores_from_stats, stratified_folds
 from r3jax.core.stats import EpisodeStats
 from r3jax.learn.r3 import make_r3
+from r3jax.runner.cells import make_task, trial_keys
 from r3jax.runner.config import load
-from r3jax.runner.experiments import (
-    make_task,
-    trial_keys,
-)
-from r3jax.runner.kinds.iterated import r3_config, scenario_hyperparams
 
 CONFIG = load(
     Path(__file__).resolve().parent.parent / "configs" / "fig6.yaml",
@@ -45,9 +42,9 @@ def both():
     """``(r3jax metrics, NumPy metrics)`` of the tiny cell, float64 on both sides."""
     with jax.enable_x64(True):
         task, task_params = make_task(CONFIG)
-        r3 = make_r3(r3_config(CONFIG, task, M))
+        r3 = make_r3(r3_static(CONFIG, task, M))
         program = jax.jit(jax.vmap(jax.vmap(r3.train, (0, None)), (None, 0)))
-        hp = scenario_hyperparams(CONFIG, task, task_params)
+        hp = r3_hyperparams(CONFIG, task, task_params)
         metrics = program(trial_keys(CONFIG, M), hp)[1]
         expected = {name: np.asarray(v) for name, v in metrics.arrays().items()}
         inputs = numpy_r3.prepare_inputs(CONFIG, M)

@@ -26,6 +26,7 @@ r3jax.configure_cpu()
 #: later.
 SLOW_FIRST = (
     "tests/runner/test_cli.py",  # 80 s
+    "tests/learn/test_es.py",  # 48 s
     "tests/learn/test_r3_wam.py",  # 50 s
     "tests/runner/test_sweep_run.py",  # 48 s
     "tests/runner/test_parallel.py",  # 47 s
@@ -35,6 +36,7 @@ SLOW_FIRST = (
     "tests/tasks/test_wam.py",  # 37 s
     "tests/learn/test_r3_variants.py",  # 36 s
     "tests/learn/test_r3.py",  # 32 s
+    "tests/learn/test_reps.py",  # 24 s
     "tests/learn/test_r3_basis_loop.py",  # 23 s
     "tests/runner/test_metrics.py",  # 23 s
     "tests/runner/test_summary.py",  # 22 s

@@ -33,7 +33,7 @@ eta``, :data:`BISECTION_STEPS` halvings in a ``lax.fori_loop``, from the
 bracket ``[eta_hi e^-SPAN, eta_hi]``, ``eta_hi = (max R - min R) / epsilon``
 (where ``KL <= (max R - min R) / eta <= epsilon``, so ``g' >= 0``) and
 ``SPAN`` = :data:`BRACKET_SPAN`. The upper end is returned, so the bound
-holds at the returned ``eta`` to the rounding of the KL, and ``|log eta -
+holds at the returned ``eta`` up to the KL's float error, and ``|log eta -
 log eta*| <= SPAN 2^-40 = 2.5e-11``: below float32's resolution, so the
 answer is ``eta*`` to float rounding. Two cases have no root, and both the
 weights of the limit ``eta -> 0``: with ``epsilon >= KL_max`` the bound

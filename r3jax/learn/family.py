@@ -276,17 +276,25 @@ def loop_hyperparams(config, task_params, scenario: Scenario) -> dict[str, Any]:
 FLOAT = 4
 
 
+def held_out_fit_bytes(config, task, trials: int) -> int:
+    """What K-fold IWCV's held-out fits of ``G`` candidates hold over
+    ``trials`` trials: ``[G, K, K]`` rescalings and ``[G, K, b, b]`` sums per
+    subsystem, quadratic in ``K`` (``b = d + 1``: features with room for a
+    bias term)."""
+    a, b = task.num_subsystems, task.obs_dim + 1
+    grid, folds = len(config.nu_grid), config.folds
+    return trials * grid * folds * (folds + b * b) * a * FLOAT
+
+
 def iwcv_bytes(config, task, trials: int, runs: int, capacity: int) -> dict:
     """What R^3's K-fold IWCV over a buffer of ``capacity`` episodes holds
     for ``G`` candidates, by key: per trial (beside scenarios that fix
-    ``nu``, those that choose it run one at a time) the held-out fits'
-    ``[G, K, K]`` rescalings and ``[G, K, b, b]`` sums per subsystem,
-    quadratic in ``K`` (``folds``); per run a few ``[G, C]`` arrays per
-    subsystem (``iterations``, which makes ``C`` large)."""
-    a, b = task.num_subsystems, task.obs_dim + 1
-    grid, folds = len(config.nu_grid), config.folds
+    ``nu``, those that choose it run one at a time) the held-out fits
+    (:func:`held_out_fit_bytes`, ``folds``); per run a few ``[G, C]`` arrays
+    per subsystem (``iterations``, which makes ``C`` large)."""
+    grid, a = len(config.nu_grid), task.num_subsystems
     return {
-        "folds": trials * grid * folds * (folds + b * b) * a * FLOAT,
+        "folds": held_out_fit_bytes(config, task, trials),
         "iterations": runs * grid * capacity * a * FLOAT * 4,
     }
 

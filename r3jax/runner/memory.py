@@ -22,13 +22,16 @@ import re
 import jax
 import jax.numpy as jnp
 
+from r3jax.learn.family import FLOAT, fold_split_key, held_out_fit_bytes
+
+__all__ = ["FLOAT", "held_out_fit_bytes"]
+
 #: Refuse when the estimate exceeds this fraction of the limit: XLA's
 #: temporaries come on top of the arrays counted here.
 HEADROOM = 0.5
-FLOAT = 4  # bytes: the programs compute in float32 unless x64 is on
 
 
-def _state_bytes(task) -> int:
+def state_bytes(task) -> int:
     """Bytes of one task state (``reset``'s output), from its shapes alone."""
     params = task.default_params()
     state = jax.eval_shape(task.reset, jax.random.key(0), params)
@@ -38,25 +41,11 @@ def _state_bytes(task) -> int:
     )
 
 
-def state_bytes(task) -> int:
-    """Bytes of one task state (``reset``'s output), from its shapes alone."""
-    return _state_bytes(task)
-
-
-def held_out_fits(config, task, trials: int) -> float:
-    """IWCV's held-out fits, once per trial: ``[G, K, K]`` rescalings and
-    ``[G, K, b, b]`` sums per subsystem, quadratic in ``K`` (``b = d + 1``:
-    features with room for a bias term)."""
-    a, b = task.num_subsystems, task.obs_dim + 1
-    grid, folds = len(config.nu_grid), config.folds
-    return trials * grid * folds * (folds + b * b) * a * FLOAT
-
-
 def split_by_folds(parts: dict, size: float, folds: int, split: int, key: str):
     """Add ``size`` bytes of an array over ``K`` folds and ``split`` episodes
-    to ``parts``: ``folds``' once ``K^2 > split`` (more folds than episodes
-    in each), else ``key``'s, the key that makes ``split`` large."""
-    parts["folds" if folds * folds > split else key] += size
+    to ``parts``, under the key :func:`r3jax.learn.family.fold_split_key`
+    charges it to."""
+    parts[fold_split_key(folds, split, key)] += size
 
 
 def cell_bytes(kind, config, task, num_points: int, episodes: int) -> dict[str, float]:

@@ -165,7 +165,7 @@ def prepare(
     configure_cpu()
     devices = () if devices is None else (f"devices={devices}",)
     config, source = load_config(config, (*overrides, *devices))
-    kind = lookup(config.kind)  # loaded already, to build the config: cached
+    kind = lookup(config.kind)  # its module was imported to build the config
     num_processes = parallel.initialize_distributed(distributed, exit_at_once)
     parallel.request_devices(config.devices, num_processes, config.trials)
     writer = parallel.is_writer()

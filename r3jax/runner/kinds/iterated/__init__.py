@@ -10,7 +10,7 @@ import numpy as np
 
 from r3jax._importing import ContractError
 from r3jax.learn import family as families
-from r3jax.learn.family import FLOAT
+from r3jax.learn.family import FLOAT, iwcv_bytes
 from r3jax.runner import memory as estimate
 from r3jax.runner.config import ConfigError
 from r3jax.runner.kinds.iterated.config import (
@@ -18,8 +18,8 @@ from r3jax.runner.kinds.iterated.config import (
     IteratedConfig,
     config_class,
     config_families,
+    families_present,
     scenario_names,
-    scenarios,
     traced_keys,
     validate,
 )
@@ -52,7 +52,7 @@ def check(config, task, source: str) -> None:
     def fail(key, message):
         raise ConfigError(source, key, message)
 
-    for member in {id(m): m for m, _ in scenarios(config)}.values():
+    for member in families_present(config):
         member.check(config, task, fail)
     for path in filter(families.is_path, config.scenarios):
         try:
@@ -115,6 +115,7 @@ def memory(config, task, num_points: int, episodes: int) -> dict[str, float]:
     grid = len(config.nu_grid)
     state = estimate.state_bytes(task)
     capacity = config.iterations * m
+    iwcv = iwcv_bytes(config, task, trials, runs, capacity)
     parts = {
         "eval_episodes": runs * (e * n * a * (d + 3) * FLOAT + e * state),
         "steps": runs * (m * n * a * (d + 3) * FLOAT),
@@ -123,12 +124,12 @@ def memory(config, task, num_points: int, episodes: int) -> dict[str, float]:
         * (
             capacity * a * (b * b + b + 6) * FLOAT  # the buffer
             + config.iterations * a * (grid + 2 * b + 8) * FLOAT  # metrics
-            + grid * capacity * a * FLOAT * 4  # IWCV over the buffer
-        ),
-        "folds": estimate.held_out_fits(config, task, trials),
+        )
+        + iwcv["iterations"],  # IWCV over the buffer
+        "folds": iwcv["folds"],
         "feature_maps": 0,
     }
-    for member in {id(m): m for m, _ in scenarios(config)}.values():
+    for member in families_present(config):
         for key, size in member.memory(config, task, trials, runs, capacity).items():
             parts[key] = parts.get(key, 0) + size
     return parts

@@ -178,6 +178,12 @@ def scenarios(config) -> list[tuple[Family, Scenario]]:
     return out
 
 
+def families_present(config) -> list[Family]:
+    """The families of the config's scenarios, each once, in order of first
+    appearance."""
+    return list({id(member): member for member, _ in scenarios(config)}.values())
+
+
 def scenario_names(config) -> list[str]:
     """The names of the config's scenarios, user families' expanded."""
     return [scenario.name for _, scenario in scenarios(config)]

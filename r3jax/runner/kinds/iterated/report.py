@@ -14,7 +14,7 @@ import numpy as np
 
 from r3jax.runner import plots
 from r3jax.runner.cells import cell_name
-from r3jax.runner.kinds.iterated.config import scenarios
+from r3jax.runner.kinds.iterated.config import families_present, scenarios
 from r3jax.runner.summary import Watched, mean_and_se
 from r3jax.tasks.base import subsystem_names
 
@@ -40,7 +40,7 @@ def _reports(config):
 def _comparisons(config) -> dict:
     """The headline differences of the families present, by summary key."""
     out = {}
-    for member in {id(m): m for m, _ in scenarios(config)}.values():
+    for member in families_present(config):
         for comparison in member.comparisons:
             out.setdefault(comparison.key, comparison)
     return out
@@ -168,12 +168,12 @@ def watched(config, task, arrays_point: dict) -> list[Watched]:
         "final_k": ((*final, "feature"), "policy", config.iterations + 1),
         "final_sigma": (final, "policy", config.iterations + 1),
     }
-    width = np.asarray(
-        [
-            member.static_config(config, task, config.episodes[0]).num_features
-            for member, _ in scenarios(config)
-        ]
-    )
+    # Each family's static config once (R3-basis's traces its feature maps).
+    widths = {
+        id(member): member.static_config(config, task, config.episodes[0]).num_features
+        for member in families_present(config)
+    }
+    width = np.asarray([widths[id(member)] for member, _ in scenarios(config)])
     out = []
     for name, (axes, what, iteration) in specs.items():
         values = arrays_point.get(name)

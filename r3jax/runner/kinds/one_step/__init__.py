@@ -102,7 +102,7 @@ def memory(config, task, num_points: int, episodes: int) -> dict[str, float]:
     """One dataset of ``M`` recorded episodes; the evaluation accumulates each
     of the ``G x E`` episodes' return on the fly; IWCV holds ``[G, M, K]``
     one-hot folds and the held-out fits
-    (:func:`r3jax.runner.memory.held_out_fits`)."""
+    (:func:`r3jax.learn.family.held_out_fit_bytes`)."""
     runs = num_points * config.trials
     a, d = task.num_subsystems, task.obs_dim
     n, m, e = config.steps, episodes, config.eval_episodes
@@ -112,7 +112,7 @@ def memory(config, task, num_points: int, episodes: int) -> dict[str, float]:
         "eval_episodes": runs * grid * e * (state + 2 * a * float_bytes),
         "steps": runs * m * n * a * (d + 3) * float_bytes,
         "episodes": runs * m * state,
-        "folds": estimate.held_out_fits(config, task, runs),
+        "folds": estimate.held_out_fit_bytes(config, task, runs),
     }
     size = runs * grid * folds * m * float_bytes
     estimate.split_by_folds(parts, size, folds, m, "episodes")
